@@ -1,0 +1,200 @@
+"""The backstepping sliding-mode control law (SPEC §3; paper eqs. 7–26 and 30–37)."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import Array
+from jax.typing import ArrayLike
+
+from ._gains import Gains
+from ._regular_form import CartPoleRegularForm, RegularForm
+
+SWITCHING_KINDS = ("tanh", "sat", "hard")
+VARIANTS = ("paper", "exact")
+
+#: Smallest |coefficient of U in ṡ4| used in the division; keeps u finite at a singular point.
+_COEFF_FLOOR = 1e-9
+
+
+def switching(kind: str, s: Array, epsilon: ArrayLike) -> Array:
+    """The switching function ``sgn`` of SPEC §3.1.
+
+    ``tanh``: ``tanh(s/ε)``; ``sat``: ``clip(s/ε, −1, 1)``; ``hard``: ``sign(s)`` (ε unused).
+    """
+    if kind == "tanh":
+        return jnp.tanh(s / epsilon)
+    if kind == "sat":
+        return jnp.clip(s / epsilon, -1.0, 1.0)
+    if kind == "hard":
+        return jnp.sign(s)
+    raise ValueError(f"unknown switching kind {kind!r}; expected one of {SWITCHING_KINDS}")
+
+
+class ControlOutput(NamedTuple):
+    """What a controller returns for one state.
+
+    Attributes:
+        u: physical input [N].
+        s: sliding variables ``(s1, s2, s3, s4)``, shape ``(4,)`` (zeros for controllers
+            without them).
+        coeff: coefficient of ``U`` in ``ṡ4`` (``(1 − ∂θ2*/∂θ2)·Υ2``); near zero at a singular
+            point of the law. ``inf`` for controllers without one.
+        ok: whether the state was inside the controller's domain; outside it ``u = 0``.
+    """
+
+    u: Array
+    s: Array
+    coeff: Array
+    ok: Array
+
+
+def _zero_reference(t: Array) -> Array:
+    return jnp.zeros_like(t)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class BSMC:
+    """Backstepping sliding-mode controller for a system in regular form.
+
+    Gains, ``ε`` and the model's parameters are array leaves (differentiable); ``variant``,
+    ``switching`` and ``reference`` are static.
+
+    Attributes:
+        gains: ``η1..η4``, ``γ1..γ4``.
+        epsilon: switching boundary-layer width ``ε`` (``tanh``, ``sat``).
+        system: the controller's (nominal) model in regular form.
+        variant: ``"paper"`` (``Γ̂1 = F̃11`` with ``z2`` frozen) or ``"exact"``
+            (``Γ̂1 = F̃11`` at ``z2 = 0``, which is ``g`` for the cart-pendulum).
+        switching: ``"tanh"``, ``"sat"`` or ``"hard"``.
+        reference: ``yd(t)`` for ``y1`` (``None``: regulation, ``yd ≡ 0``); its derivatives
+            come from automatic differentiation.
+
+    Example:
+        >>> ctrl = BSMC()                    # Table 1 gains, the paper's cart-pendulum
+        >>> out = ctrl(jnp.array([0.0, 0.0, 0.5, 0.0]), 0.0)
+        >>> out.u, out.s
+    """
+
+    gains: Gains = dataclasses.field(default_factory=Gains)
+    epsilon: ArrayLike = 0.01
+    system: RegularForm = dataclasses.field(default_factory=CartPoleRegularForm)
+    variant: str = dataclasses.field(default="paper", metadata={"static": True})
+    switching: str = dataclasses.field(default="tanh", metadata={"static": True})
+    reference: Callable[[Array], Array] | None = dataclasses.field(
+        default=None, metadata={"static": True}
+    )
+
+    def __post_init__(self) -> None:
+        if self.variant not in VARIANTS:
+            raise ValueError(f"unknown variant {self.variant!r}; expected one of {VARIANTS}")
+        if self.switching not in SWITCHING_KINDS:
+            raise ValueError(
+                f"unknown switching kind {self.switching!r}; expected one of {SWITCHING_KINDS}"
+            )
+
+    def __call__(self, x: ArrayLike, t: ArrayLike) -> ControlOutput:
+        return bsmc_control(self, x, t)
+
+
+def bsmc_control(ctrl: BSMC, x: ArrayLike, t: ArrayLike) -> ControlOutput:
+    """Evaluate the BSMC law at state ``x`` and time ``t``.
+
+    ::
+
+        s1  = y1 − yd
+        y2* = ẏd − η1 s1 − γ1 sgn(s1)                      (eq. 9, with γ1)
+        s2  = y2 − y2*
+        v   = d/dt(y2*) − s1 − η2 s2 − γ2 sgn(s2)          (eq. 14)
+        θ1* = F̃12⁻¹(v / Γ̂1)                                (eqs. 16, 34)
+        s3  = θ1 − θ1*
+        θ2* = d/dt(θ1*) − η3 s3 − γ3 sgn(s3)                (eqs. 21, 35)
+        s4  = θ2 − θ2*
+        U   solves  d/dt(s4) = −s3 − η4 s4 − γ4 sgn(s4)     (eqs. 25–26)
+
+    Every ``d/dt`` is a ``jax.jvp`` along the nominal regular-form vector field plus the
+    explicit time derivative through ``yd``. ``d/dt(s4)`` is affine in ``U``; one
+    ``jax.linearize`` of ``θ2*`` gives both its drift part and its ``U`` coefficient, and ``U``
+    is solved exactly. In the ``"paper"`` variant the ``z2`` inside ``Γ̂1`` is a separate
+    argument held at its current value while differentiating (never ``stop_gradient``, which
+    would also cut the gains' gradients through the state).
+
+    Args:
+        ctrl: the controller.
+        x: physical state, shape ``(4,)``.
+        t: time [s], scalar.
+
+    Returns:
+        :class:`ControlOutput`. Outside ``ctrl.system``'s domain the law is evaluated at the
+        origin instead and ``ok`` is False, so no NaN leaves this function.
+    """
+    system = ctrl.system
+    eta = jnp.asarray(ctrl.gains.eta)
+    gamma = jnp.asarray(ctrl.gains.gamma)
+    eps = ctrl.epsilon
+    yd = ctrl.reference or _zero_reference
+    x = jnp.asarray(x)
+    t = jnp.asarray(t, dtype=x.dtype)
+
+    ok = system.in_domain(x)
+    x = jnp.where(ok, x, jnp.zeros_like(x))
+    xi = system.to_regular(x)
+
+    def sgn(s: Array) -> Array:
+        return switching(ctrl.switching, s, eps)
+
+    def ddt(fn: Callable[[Array, Array], Array]) -> Callable[[Array, Array], Array]:
+        """Time derivative of ``fn(ξ, t)`` along the nominal drift (no U-dependence needed)."""
+
+        def d(xi_: Array, t_: Array) -> Array:
+            return jax.jvp(fn, (xi_, t_), (system.drift(xi_), jnp.ones_like(t_)))[1]
+
+        return d
+
+    def yd_dot(t_: Array) -> Array:
+        return jax.jvp(yd, (t_,), (jnp.ones_like(t_),))[1]
+
+    def y2_star(xi_: Array, t_: Array) -> Array:
+        s1 = xi_[0] - yd(t_)
+        return yd_dot(t_) - eta[0] * s1 - gamma[0] * sgn(s1)
+
+    z2_frozen = xi[3] if ctrl.variant == "paper" else jnp.zeros_like(xi[3])
+
+    def theta1_star(xi_: Array, t_: Array) -> Array:
+        s1 = xi_[0] - yd(t_)
+        s2 = xi_[1] - y2_star(xi_, t_)
+        v = ddt(y2_star)(xi_, t_) - s1 - eta[1] * s2 - gamma[1] * sgn(s2)
+        Gamma1_hat = system.F11(xi_.at[3].set(z2_frozen))
+        return system.F12_inv(v / Gamma1_hat)
+
+    def theta2_star(xi_: Array, t_: Array) -> tuple[Array, Array]:
+        s3 = xi_[2] - theta1_star(xi_, t_)
+        return ddt(theta1_star)(xi_, t_) - eta[2] * s3 - gamma[2] * sgn(s3), s3
+
+    theta2s, lin, s3 = jax.linearize(theta2_star, xi, t, has_aux=True)
+    dtheta2s_drift = lin(system.drift(xi), jnp.ones_like(t))
+    dtheta2s_dU = lin(system.input_direction(xi), jnp.zeros_like(t))
+
+    s1 = xi[0] - yd(t)
+    s2 = xi[1] - y2_star(xi, t)
+    s4 = xi[3] - theta2s
+    # d/dt s4 = F̃2 + G̃2 U − (dθ2*/dt along the drift) − (∂θ2*/∂z2) G̃2 U = a + coeff·U.
+    a = system.F2(xi) - dtheta2s_drift
+    coeff = system.G2(xi) - dtheta2s_dU
+    coeff_safe = jnp.where(
+        jnp.abs(coeff) < _COEFF_FLOOR, jnp.where(coeff < 0, -_COEFF_FLOOR, _COEFF_FLOOR), coeff
+    )
+    target = -s3 - eta[3] * s4 - gamma[3] * sgn(s4)
+    U = (target - a) / coeff_safe
+    u = system.input_from_U(xi, U)
+    return ControlOutput(
+        u=jnp.where(ok, u, jnp.zeros_like(u)),
+        s=jnp.stack([s1, s2, s3, s4]),
+        coeff=coeff,
+        ok=ok,
+    )
