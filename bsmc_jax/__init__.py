@@ -1,0 +1,46 @@
+"""bsmc_jax: differentiable, batched simulation and gain tuning of backstepping sliding-mode
+control (BSMC) for underactuated systems in regular form, in JAX.
+
+The first system is the cart-pendulum of Ullah et al. (2020). Data flows one way:
+plant → regular form → control law → simulator → metrics → gains file.
+"""
+
+import importlib.metadata
+
+from ._controller import BSMC as BSMC
+from ._controller import SWITCHING_KINDS as SWITCHING_KINDS
+from ._controller import VARIANTS as VARIANTS
+from ._controller import ControlOutput as ControlOutput
+from ._controller import bsmc_control as bsmc_control
+from ._controller import switching as switching
+from ._gains import Gains as Gains
+from ._gains import validate_gains as validate_gains
+from ._gains_file import GainsFile as GainsFile
+from ._gains_file import GainsFileError as GainsFileError
+from ._gains_file import atomic_write_bytes as atomic_write_bytes
+from ._gains_file import load_gains_file as load_gains_file
+from ._gains_file import parse_gains_json as parse_gains_json
+from ._gains_file import save_gains_file as save_gains_file
+from ._metrics import InputMetrics as InputMetrics
+from ._metrics import SignalMetrics as SignalMetrics
+from ._metrics import TrajectoryMetrics as TrajectoryMetrics
+from ._metrics import input_metrics as input_metrics
+from ._metrics import signal_metrics as signal_metrics
+from ._metrics import trajectory_metrics as trajectory_metrics
+from ._plant import CartPoleParams as CartPoleParams
+from ._plant import cart_pole_dynamics as cart_pole_dynamics
+from ._plant import total_energy as total_energy
+from ._regular_form import CartPoleRegularForm as CartPoleRegularForm
+from ._regular_form import RegularForm as RegularForm
+from ._scenario import Scenario as Scenario
+from ._scenario import paper_scenario as paper_scenario
+from ._simulate import MODES as MODES
+from ._simulate import Trajectory as Trajectory
+from ._simulate import num_steps as num_steps
+from ._simulate import rk4_step as rk4_step
+from ._simulate import simulate as simulate
+
+try:
+    __version__ = importlib.metadata.version("bsmc_jax")
+except importlib.metadata.PackageNotFoundError:  # running from a source tree
+    __version__ = "0.0.0+unknown"

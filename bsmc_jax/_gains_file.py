@@ -1,0 +1,220 @@
+"""The JSON gains file (SPEC §8): validated loading and atomic writing."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ._controller import SWITCHING_KINDS, VARIANTS
+from ._gains import Gains, validate_gains
+from ._plant import CartPoleParams
+
+SCHEMA = "bsmc-gains/1"
+_TOP_KEYS = {"schema", "gains", "controller", "plant", "objective", "metrics", "provenance"}
+_PLANT_KEYS = ("M", "m", "l", "g")
+
+
+class GainsFileError(ValueError):
+    """A gains file that cannot be read or does not follow the schema; the message names the
+    file and the field."""
+
+
+@dataclasses.dataclass(frozen=True)
+class GainsFile:
+    """Contents of a gains file.
+
+    Attributes:
+        gains: the eight gains.
+        variant: ``"paper"`` or ``"exact"``.
+        switching: ``"tanh"``, ``"sat"`` or ``"hard"``.
+        epsilon: switching boundary-layer width ``ε``.
+        plant: nominal plant the gains were designed for.
+        objective: tuning objective settings (free-form; filled by the tuner).
+        metrics: ``initial`` / ``train`` / ``validation`` metrics (free-form).
+        provenance: how the file was made (free-form).
+    """
+
+    gains: Gains = dataclasses.field(default_factory=Gains)
+    variant: str = "paper"
+    switching: str = "tanh"
+    epsilon: float = 0.01
+    plant: CartPoleParams = dataclasses.field(default_factory=CartPoleParams)
+    objective: dict[str, Any] = dataclasses.field(default_factory=dict)
+    metrics: dict[str, Any] = dataclasses.field(default_factory=dict)
+    provenance: dict[str, Any] = dataclasses.field(default_factory=dict)
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "schema": SCHEMA,
+            "gains": {
+                "eta": [float(v) for v in np.asarray(self.gains.eta)],
+                "gamma": [float(v) for v in np.asarray(self.gains.gamma)],
+            },
+            "controller": {
+                "variant": self.variant,
+                "switching": self.switching,
+                "epsilon": float(self.epsilon),
+            },
+            "plant": {k: float(getattr(self.plant, k)) for k in _PLANT_KEYS},
+            "objective": _json_safe(self.objective),
+            "metrics": _json_safe(self.metrics),
+            "provenance": _json_safe(self.provenance),
+        }
+
+
+def _json_safe(value: Any) -> Any:
+    """Free-form sections as plain JSON: NaN/inf become null, arrays become lists."""
+    if isinstance(value, dict):
+        return {str(k): _json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_json_safe(v) for v in value]
+    if isinstance(value, np.ndarray | np.generic) or hasattr(value, "__jax_array__"):
+        return _json_safe(np.asarray(value).tolist())
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def _section(doc: dict, key: str, keys: tuple[str, ...] | set[str], err) -> dict:
+    if key not in doc:
+        raise err(f"missing field '{key}'")
+    sec = doc[key]
+    if not isinstance(sec, dict):
+        raise err(f"field '{key}' must be an object")
+    unknown = sorted(set(sec) - set(keys))
+    if unknown:
+        raise err(f"unknown field '{key}.{unknown[0]}'")
+    for k in keys:
+        if k not in sec:
+            raise err(f"missing field '{key}.{k}'")
+    return sec
+
+
+def _number(value: Any, field: str, err, positive: bool = True) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise err(f"field '{field}' must be a number, got {value!r}")
+    v = float(value)
+    if not math.isfinite(v):
+        raise err(f"field '{field}' is not finite: {value!r}")
+    if positive and v <= 0:
+        raise err(f"field '{field}' must be > 0, got {v}")
+    return v
+
+
+def parse_gains_json(doc: Any, source: str = "gains file") -> GainsFile:
+    """Validate a decoded gains document and return its contents.
+
+    Raises:
+        GainsFileError: with a one-line message naming ``source`` and the field.
+    """
+
+    def err(msg: str) -> GainsFileError:
+        return GainsFileError(f"{source}: {msg}")
+
+    if not isinstance(doc, dict):
+        raise err("top level must be a JSON object")
+    unknown = sorted(set(doc) - _TOP_KEYS)
+    if unknown:
+        raise err(f"unknown field '{unknown[0]}'")
+    if "schema" not in doc:
+        raise err("missing field 'schema'")
+    if doc["schema"] != SCHEMA:
+        raise err(f"unknown schema {doc['schema']!r}; expected {SCHEMA!r}")
+
+    g = _section(doc, "gains", ("eta", "gamma"), err)
+    for name in ("eta", "gamma"):
+        vals = g[name]
+        if not isinstance(vals, list) or any(
+            isinstance(v, bool) or not isinstance(v, int | float) for v in vals
+        ):
+            raise err(f"field 'gains.{name}' must be a list of 4 numbers")
+    try:
+        gains = validate_gains(g["eta"], g["gamma"], where="gains")
+    except ValueError as e:
+        raise err(f"field {e}") from None
+
+    c = _section(doc, "controller", ("variant", "switching", "epsilon"), err)
+    if c["variant"] not in VARIANTS:
+        raise err(f"field 'controller.variant' must be one of {VARIANTS}, got {c['variant']!r}")
+    if c["switching"] not in SWITCHING_KINDS:
+        raise err(
+            f"field 'controller.switching' must be one of {SWITCHING_KINDS}, "
+            f"got {c['switching']!r}"
+        )
+    epsilon = _number(c["epsilon"], "controller.epsilon", err)
+
+    p = _section(doc, "plant", _PLANT_KEYS, err)
+    plant = CartPoleParams(**{k: _number(p[k], f"plant.{k}", err) for k in _PLANT_KEYS})
+
+    extras = {}
+    for key in ("objective", "metrics", "provenance"):
+        v = doc.get(key, {})
+        if not isinstance(v, dict):
+            raise err(f"field '{key}' must be an object")
+        extras[key] = v
+    return GainsFile(
+        gains=gains,
+        variant=c["variant"],
+        switching=c["switching"],
+        epsilon=epsilon,
+        plant=plant,
+        **extras,
+    )
+
+
+def _reject_constant(name: str) -> None:
+    raise ValueError(f"non-finite number {name}")
+
+
+def load_gains_file(path: str | os.PathLike) -> GainsFile:
+    """Read and validate a gains file (SPEC §8).
+
+    Raises:
+        GainsFileError: unreadable file, invalid JSON, or a schema violation; the message is
+            one line naming the file and the field.
+    """
+    source = f"gains file {os.fspath(path)}"
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as e:
+        reason = e.strerror if isinstance(e, OSError) and e.strerror else type(e).__name__
+        raise GainsFileError(f"{source}: cannot read ({reason})") from None
+    try:
+        doc = json.loads(text, parse_constant=_reject_constant)
+    except ValueError as e:
+        raise GainsFileError(f"{source}: invalid JSON ({e})") from None
+    return parse_gains_json(doc, source)
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
+    """Write ``data`` to ``path`` through a temporary file in the same folder and a rename,
+    so an interrupted write never leaves a partial file."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent or ".")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+
+
+def save_gains_file(path: str | os.PathLike, contents: GainsFile) -> None:
+    """Validate ``contents`` and write it atomically as a SPEC §8 gains file."""
+    doc = contents.to_json()
+    parse_gains_json(doc, f"gains to write to {os.fspath(path)}")
+    text = json.dumps(doc, indent=2, allow_nan=False) + "\n"
+    atomic_write_bytes(path, text.encode("utf-8"))
