@@ -134,12 +134,13 @@ def bsmc_control(ctrl: BSMC, x: ArrayLike, t: ArrayLike) -> ControlOutput:
         origin instead and ``ok`` is False, so no NaN leaves this function.
     """
     system = ctrl.system
-    eta = jnp.asarray(ctrl.gains.eta)
-    gamma = jnp.asarray(ctrl.gains.gamma)
-    eps = ctrl.epsilon
-    yd = ctrl.reference or _zero_reference
     x = jnp.asarray(x)
-    t = jnp.asarray(t, dtype=x.dtype)
+    dtype = x.dtype  # the state's precision rules; gains given in float64 follow it
+    eta = jnp.asarray(ctrl.gains.eta, dtype=dtype)
+    gamma = jnp.asarray(ctrl.gains.gamma, dtype=dtype)
+    eps = jnp.asarray(ctrl.epsilon, dtype=dtype)
+    yd = ctrl.reference or _zero_reference
+    t = jnp.asarray(t, dtype=dtype)
 
     ok = system.in_domain(x)
     x = jnp.where(ok, x, jnp.zeros_like(x))

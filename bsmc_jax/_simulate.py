@@ -243,14 +243,20 @@ def _simulate(controller, scenario, plant, limits, *, n: int, dt: float, mode: s
     )
 
     n_chunks, rem = divmod(n, k)
+    # Rematerialise each step in reverse mode: O(steps) memory for the carry only, and a much
+    # smaller program to compile than with every stage's residuals stored.
+    step_ckpt = jax.checkpoint(step)
 
     def chunk(carry: _Carry, j: Array) -> tuple[_Carry, tuple]:
-        carry, recs = jax.lax.scan(step, carry, j * k + jnp.arange(k))
+        carry, recs = jax.lax.scan(step_ckpt, carry, j * k + jnp.arange(k))
         return carry, jax.tree.map(lambda r: r[0], recs)
 
-    carry, recs = jax.lax.scan(chunk, init, jnp.arange(n_chunks))
+    if k == 1:
+        carry, recs = jax.lax.scan(step_ckpt, init, jnp.arange(n))
+    else:
+        carry, recs = jax.lax.scan(chunk, init, jnp.arange(n_chunks))
     if rem:
-        carry, tail = jax.lax.scan(step, carry, n_chunks * k + jnp.arange(rem))
+        carry, tail = jax.lax.scan(step_ckpt, carry, n_chunks * k + jnp.arange(rem))
         last = jax.tree.map(lambda r: r[0], tail)
     else:
         last = final_record(carry, n)

@@ -1,0 +1,37 @@
+"""Gradients of a trajectory cost with respect to all eight gains (SPEC §9) against central
+finite differences in float64. A `stop_gradient` used to freeze θ2 would fail this test."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from bsmc_jax import BSMC, Gains, paper_scenario, simulate
+
+T, DT = 2.0, 1e-2
+SCEN = paper_scenario(0.4, disturbance="none")
+
+
+def _cost(variant):
+    def cost(theta):
+        gains = Gains(eta=theta[:4], gamma=theta[4:])
+        traj = simulate(BSMC(gains=gains, variant=variant), SCEN, T=T, dt=DT)
+        p, th = traj.x[:, 0], traj.x[:, 2]
+        return jnp.sum(traj.t * (p**2 + th**2)) * DT + 0.01 * jnp.sum(traj.u**2) * DT
+
+    return cost
+
+
+@pytest.mark.parametrize("variant", ["paper", "exact"])
+def test_gain_gradient_matches_central_differences(variant):
+    theta0 = jnp.concatenate([Gains().eta, jnp.array([0.05, 0.08, 0.03, 0.1])])
+    cost = _cost(variant)
+    value, grad = jax.jit(jax.value_and_grad(cost))(theta0)
+    f = jax.jit(cost)
+    h = 1e-5
+    eye = jnp.eye(8)
+    fd = jnp.array([(f(theta0 + h * e) - f(theta0 - h * e)) / (2 * h) for e in eye])
+    fd, grad = np.asarray(fd), np.asarray(grad)
+    assert np.all(np.isfinite(grad)) and float(value) > 0
+    rel = np.abs(grad - fd) / np.maximum(np.abs(fd), 1e-3 * np.max(np.abs(fd)))
+    assert np.max(rel) <= 1e-5, (rel, grad, fd)

@@ -1,0 +1,138 @@
+"""Simulator (SPEC §5): divergence handling, flags, decimation, dtype, vmap."""
+
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from bsmc_jax import BSMC, Gains, Scenario, num_steps, paper_scenario, simulate
+
+T, DT = 2.0, 1e-2
+
+
+@pytest.fixture(scope="module")
+def nominal():
+    return simulate(BSMC(), paper_scenario(0.5), T=T, dt=DT)
+
+
+def test_trajectory_shape_and_time_grid(nominal):
+    n = num_steps(T, DT)
+    assert nominal.t.shape == (n + 1,)
+    assert nominal.x.shape == (n + 1, 4) and nominal.s.shape == (n + 1, 4)
+    np.testing.assert_allclose(nominal.t, np.arange(n + 1) * DT, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(nominal.x[0], paper_scenario(0.5).x0)
+
+
+@pytest.mark.parametrize("k", [5, 7])
+def test_decimation_keeps_every_kth_sample(nominal, k):
+    dec = simulate(BSMC(), paper_scenario(0.5), T=T, dt=DT, decimate=k)
+    idx = np.arange(0, num_steps(T, DT) + 1, k)
+    np.testing.assert_allclose(dec.t, nominal.t[idx], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(dec.x, nominal.x[idx], rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(dec.u, nominal.u[idx], rtol=1e-12, atol=1e-12)
+
+
+def test_sampled_mode_holds_u_over_each_step(nominal):
+    """Zero-order hold: the recorded u[k] is the law at x[k], t[k]."""
+    ctrl = BSMC()
+    for k in (0, 37, 150):
+        out = ctrl(nominal.x[k], nominal.t[k])
+        np.testing.assert_allclose(out.u, nominal.u[k], rtol=1e-12)
+        np.testing.assert_allclose(out.s, nominal.s[k], rtol=1e-12, atol=1e-14)
+
+
+def test_huge_disturbance_diverges_without_nan_in_state_or_gradient():
+    scen = Scenario(x0=np.array([0.0, 0.0, 0.2, 0.0]), amplitude=800.0, omega=3.0, t_on=0.0)
+
+    def run(eta):
+        return simulate(BSMC(gains=Gains(eta=eta)), scen, T=T, dt=DT)
+
+    traj = run(Gains().eta)
+    assert bool(traj.diverged)
+    assert 0.0 < float(traj.t_diverged) < T
+    assert np.all(np.isfinite(np.asarray(traj.x)))
+    after = np.asarray(traj.t) > float(traj.t_diverged)
+    assert np.all(np.asarray(traj.u)[after] == 0.0)
+    frozen = np.asarray(traj.x)[after]
+    assert np.all(frozen == frozen[0]) and np.all(np.abs(frozen[:, 2]) < 1.4)
+
+    def cost(eta):
+        tr = run(eta)
+        return jnp.sum(tr.x[:, 2] ** 2 + tr.x[:, 0] ** 2) + 1e-3 * jnp.sum(tr.u**2)
+
+    g = jax.jit(jax.grad(cost))(jnp.asarray(Gains().eta))
+    assert np.all(np.isfinite(np.asarray(g)))
+
+
+def test_actuator_limit_clips_and_flags(nominal):
+    traj = simulate(BSMC(), paper_scenario(0.5), T=T, dt=DT, u_max=5.0)
+    assert float(np.max(np.abs(np.asarray(traj.u)))) <= 5.0
+    assert bool(traj.singular)
+    assert float(traj.max_abs_u_demand) > 5.0
+    assert not bool(nominal.singular)
+
+
+def test_singular_coefficient_is_flagged(nominal):
+    """The coefficient of U stays near Υ2(0) ≈ −1.46 on the nominal run; a threshold above
+    its smallest magnitude must raise the flag, one below must not."""
+    cmin = float(nominal.min_abs_coeff)
+    assert 0.1 < cmin < 10
+    above = simulate(BSMC(), paper_scenario(0.5), T=T, dt=DT, coeff_min=cmin * 1.01)
+    below = simulate(BSMC(), paper_scenario(0.5), T=T, dt=DT, coeff_min=cmin * 0.99)
+    assert bool(above.singular) and not bool(below.singular)
+
+
+def test_vmap_over_scenarios_equals_single_runs():
+    thetas = np.array([0.5, -0.3, 0.1])
+    batch = jax.tree.map(lambda *v: jnp.stack(v), *[paper_scenario(th) for th in thetas])
+    out = jax.vmap(lambda sc: simulate(BSMC(), sc, T=T, dt=DT))(batch)
+    for i, th in enumerate(thetas):
+        one = simulate(BSMC(), paper_scenario(th), T=T, dt=DT)
+        np.testing.assert_allclose(out.x[i], one.x, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(out.u[i], one.u, rtol=1e-12, atol=1e-12)
+
+
+def test_dtype_follows_inputs():
+    scen = jax.tree.map(lambda v: jnp.asarray(v, jnp.float32), paper_scenario(0.5))
+    traj = simulate(BSMC(), scen, T=T, dt=DT)
+    assert traj.x.dtype == jnp.float32 and traj.u.dtype == jnp.float32
+    ref = simulate(BSMC(), paper_scenario(0.5), T=T, dt=DT)
+    assert ref.x.dtype == jnp.float64
+    np.testing.assert_allclose(traj.x, ref.x, rtol=0, atol=1e-4)
+
+
+def test_library_import_leaves_jax_config_alone():
+    code = "import jax, bsmc_jax; assert not jax.config.jax_enable_x64; print('ok')"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(T=0.0), "T must be > 0"),
+        (dict(dt=-1e-3), "dt must be > 0"),
+        (dict(dt=3.0), "larger than the horizon"),
+        (dict(dt=0.003), "whole number of steps"),
+        (dict(mode="fast"), "unknown mode"),
+        (dict(decimate=0), "decimate"),
+        (dict(T=float("nan")), "finite"),
+        (dict(theta_max=2.0), "theta_max"),
+    ],
+)
+def test_bad_settings_raise(kwargs, match):
+    args = dict(T=T, dt=DT) | kwargs
+    with pytest.raises(ValueError, match=match):
+        simulate(BSMC(), paper_scenario(0.5), **args)
+
+
+def test_out_of_domain_initial_state_raises():
+    with pytest.raises(ValueError, match="theta"):
+        simulate(BSMC(), paper_scenario(1.6), T=T, dt=DT)
+    with pytest.raises(ValueError, match="variant"):
+        BSMC(variant="fancy")
+    with pytest.raises(ValueError, match="switching"):
+        BSMC(switching="relay")
