@@ -75,7 +75,9 @@ def build_parser() -> argparse.ArgumentParser:
     g = sim.add_argument_group("controller")
     g.add_argument("--gains", metavar="FILE", help="gains file (JSON, schema bsmc-gains/1)")
     g.add_argument("--variant", choices=VARIANTS, help="law variant (default: paper)")
-    g.add_argument("--switching", choices=SWITCHING_KINDS, help="switching function (default: tanh)")
+    g.add_argument(
+        "--switching", choices=SWITCHING_KINDS, help="switching function (default: tanh)"
+    )
     g.add_argument("--epsilon", type=_finite("--epsilon"), help="boundary layer ε (default 0.01)")
     g.add_argument("--u-max", type=_finite("--u-max"), help="actuator limit [N] (default: none)")
     s = sim.add_argument_group("scenario")
@@ -241,9 +243,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     if not 0 < args.theta_max < math.pi / 2:
         raise BadInput(f"--theta-max must be in (0, π/2) rad, got {args.theta_max}")
     if abs(args.theta0) >= math.pi / 2:
-        raise BadInput(
-            f"--theta0 {args.theta0} rad is outside the controller's domain |θ| < π/2"
-        )
+        raise BadInput(f"--theta0 {args.theta0} rad is outside the controller's domain |θ| < π/2")
     if abs(args.theta0) >= args.theta_max:
         raise BadInput(
             f"--theta0 {args.theta0} rad is beyond the divergence threshold "

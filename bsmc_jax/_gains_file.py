@@ -145,8 +145,7 @@ def parse_gains_json(doc: Any, source: str = "gains file") -> GainsFile:
         raise err(f"field 'controller.variant' must be one of {VARIANTS}, got {c['variant']!r}")
     if c["switching"] not in SWITCHING_KINDS:
         raise err(
-            f"field 'controller.switching' must be one of {SWITCHING_KINDS}, "
-            f"got {c['switching']!r}"
+            f"field 'controller.switching' must be one of {SWITCHING_KINDS}, got {c['switching']!r}"
         )
     epsilon = _number(c["epsilon"], "controller.epsilon", err)
 

@@ -20,9 +20,7 @@ from bsmc_jax import (
 
 @pytest.mark.parametrize("variant", ["paper", "exact"])
 def test_converges_from_theta0_half_rad(variant):
-    traj = simulate(
-        BSMC(variant=variant), paper_scenario(0.5, disturbance="none"), T=10.0, dt=2e-3
-    )
+    traj = simulate(BSMC(variant=variant), paper_scenario(0.5, disturbance="none"), T=10.0, dt=2e-3)
     assert not bool(traj.diverged)
     assert not bool(traj.singular)
     late = np.asarray(traj.t) >= 8.0
@@ -148,8 +146,15 @@ def test_continuous_mode_matches_scipy_dop853(variant):
         return _numpy_plant(x, force, P)
 
     t_eval = np.asarray(traj.t)
-    ref = solve_ivp(rhs, (0.0, 10.0), np.asarray(scen.x0), method="DOP853",
-                    rtol=1e-12, atol=1e-12, t_eval=t_eval)
+    ref = solve_ivp(
+        rhs,
+        (0.0, 10.0),
+        np.asarray(scen.x0),
+        method="DOP853",
+        rtol=1e-12,
+        atol=1e-12,
+        t_eval=t_eval,
+    )
     assert ref.success
     err = np.max(np.abs(ref.y.T - np.asarray(traj.x)))
     assert err <= 1e-6, err

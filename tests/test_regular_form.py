@@ -36,12 +36,14 @@ def test_y_ddot_is_independent_of_u_and_matches_the_regular_form():
             np.testing.assert_allclose(r[1], rates[0][1], rtol=1e-12, atol=1e-10)
         theta, theta_dot = x[2], x[3]
         # ẏ2 = Γ1 tanθ1, θ̇2 = Γ2 + Υ2 U with U = u + m l θ̇² sinθ.
-        np.testing.assert_allclose(rates[0][1], rf.Gamma1(theta, theta_dot) * jnp.tan(theta),
-                                   rtol=1e-12, atol=1e-10)
+        np.testing.assert_allclose(
+            rates[0][1], rf.Gamma1(theta, theta_dot) * jnp.tan(theta), rtol=1e-12, atol=1e-10
+        )
         u = 17.0
         U = u + params.m * params.l * theta_dot**2 * jnp.sin(theta)
-        np.testing.assert_allclose(rates[2][3], rf.Gamma2(theta) + rf.Upsilon2(theta) * U,
-                                   rtol=1e-12, atol=1e-10)
+        np.testing.assert_allclose(
+            rates[2][3], rf.Gamma2(theta) + rf.Upsilon2(theta) * U, rtol=1e-12, atol=1e-10
+        )
         # The same ξ̇ comes from the regular-form interface (drift + input direction).
         U_of_u = u - float(rf.input_from_U(xi, 0.0))
         np.testing.assert_allclose(

@@ -1,0 +1,7 @@
+"""``python -m bsmc_jax`` is the ``bsmc`` command."""
+
+import sys
+
+from ._cli import main
+
+sys.exit(main())

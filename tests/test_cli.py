@@ -1,0 +1,155 @@
+"""`bsmc simulate` as a user runs it: a subprocess, its files, its exit status."""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from bsmc_jax import BSMC, GainsFile, paper_scenario, save_gains_file, simulate, trajectory_metrics
+
+SHORT = ["--T", "2", "--dt", "0.01"]
+
+
+def _env(tmp):
+    return dict(os.environ, BSMC_CACHE_DIR=str(tmp / "jax-cache"), MPLBACKEND="Agg")
+
+
+def _run(args, tmp, **kw):
+    return subprocess.run(
+        [sys.executable, "-m", "bsmc_jax", *args],
+        capture_output=True,
+        text=True,
+        env=_env(tmp),
+        cwd=tmp,
+        timeout=300,
+        **kw,
+    )
+
+
+@pytest.fixture(scope="module")
+def tmp(tmp_path_factory):
+    return tmp_path_factory.mktemp("cli")
+
+
+@pytest.fixture(scope="module")
+def good_run(tmp):
+    out = _run(
+        ["simulate", *SHORT, "--out", "traj.csv", "--plot", "fig.png", "--decimate", "2"], tmp
+    )
+    return out
+
+
+def test_simulate_writes_csv_plot_and_table(good_run, tmp):
+    assert good_run.returncode == 0, good_run.stderr
+    lines = (tmp / "traj.csv").read_text().splitlines()
+    assert lines[0] == "t,p,p_dot,theta,theta_dot,u,s1,s2,s3,s4"
+    data = np.loadtxt(tmp / "traj.csv", delimiter=",", skiprows=1)
+    assert data.shape == (101, 10)  # 201 samples, every 2nd kept
+    ref = simulate(BSMC(), paper_scenario(0.5), T=2.0, dt=0.01)
+    np.testing.assert_allclose(data[:, 1:5], np.asarray(ref.x)[::2], rtol=1e-8, atol=1e-10)
+    np.testing.assert_allclose(data[:, 5], np.asarray(ref.u)[::2], rtol=1e-8, atol=1e-10)
+    assert (tmp / "fig.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert (tmp / "fig.png").stat().st_size > 20_000
+    # The printed settling times are the library's metrics of the same run.
+    m = trajectory_metrics(ref, paper_scenario(0.5))
+    row = next(r for r in good_run.stdout.splitlines() if r.startswith("Settling time"))
+    printed = [float(v) if v != "—" else np.nan for v in row.split()[-2:]]
+    np.testing.assert_allclose(printed, [m.pendulum.settling_time, m.cart.settling_time], rtol=1e-3)
+    assert not [f for f in os.listdir(tmp) if f.endswith(".tmp")]
+
+
+def test_gains_file_is_used_and_options_override_it(tmp):
+    path = tmp / "g.json"
+    save_gains_file(path, GainsFile(variant="exact", switching="sat", epsilon=0.05))
+    out = _run(
+        [
+            "simulate",
+            *SHORT,
+            "--gains",
+            "g.json",
+            "--switching",
+            "tanh",
+            "--dtype",
+            "float32",
+            "--disturbance",
+            "none",
+            "--theta0",
+            "-0.3",
+        ],
+        tmp,
+    )
+    assert out.returncode == 0, out.stderr
+    title = out.stdout.splitlines()[0]
+    assert "exact" in title and "tanh" in title and "0.05" in title and "-0.3" in title
+    assert "float32" in out.stdout
+
+
+BAD = [
+    (["--theta0", "1.6"], "theta0"),
+    (["--theta0", "-2"], "theta0"),
+    (["--theta0", "nan"], "finite"),
+    (["--p0", "inf"], "finite"),
+    (["--dt", "0"], "dt must be > 0"),
+    (["--dt", "-0.01"], "dt must be > 0"),
+    (["--dt", "5"], "larger than the horizon"),
+    (["--T", "0"], "T must be > 0"),
+    (["--T", "abc"], "must be a number"),
+    (["--epsilon", "0"], "epsilon"),
+    (["--epsilon", "-1"], "epsilon"),
+    (["--mode", "fast"], "invalid choice"),
+    (["--switching", "relay"], "invalid choice"),
+    (["--variant", "x"], "invalid choice"),
+    (["--disturbance", "big"], "invalid choice"),
+    (["--gains", "missing.json"], "cannot read"),
+    (["--gains", "bad.json"], "gains.eta"),
+    (["--gains", "garbage.json"], "invalid JSON"),
+    (["--out", "nodir/x.csv"], "does not exist"),
+    (["--out", "x.txt"], ".csv"),
+    (["--decimate", "0"], "decimate"),
+    (["--u-max", "-3"], "u-max"),
+    (["--frobnicate"], "unrecognized"),
+]
+
+
+@pytest.fixture(scope="module")
+def bad_results(tmp):
+    doc = GainsFile().to_json()
+    doc["gains"]["eta"] = [1.0, 2.0]
+    (tmp / "bad.json").write_text(json.dumps(doc))
+    (tmp / "garbage.json").write_text("{oops")
+    procs = []
+    for i, (args, _) in enumerate(BAD):
+        out = f"out{i}.csv"
+        extra = [] if "--out" in args else ["--out", out]
+        procs.append(
+            (
+                out,
+                subprocess.Popen(
+                    [sys.executable, "-m", "bsmc_jax", "simulate", *SHORT, *args, *extra],
+                    stdout=subprocess.PIPE,
+                    stderr=subprocess.PIPE,
+                    text=True,
+                    env=_env(tmp),
+                    cwd=tmp,
+                ),
+            )
+        )
+    results = []
+    for out, p in procs:
+        stdout, stderr = p.communicate(timeout=300)
+        results.append((out, p.returncode, stdout, stderr))
+    return results
+
+
+@pytest.mark.parametrize("i", range(len(BAD)), ids=[" ".join(a) for a, _ in BAD])
+def test_bad_input_exits_2_with_one_line(bad_results, tmp, i):
+    out_file, rc, _, stderr = bad_results[i]
+    assert "Traceback" not in stderr
+    lines = [ln for ln in stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1, stderr
+    assert lines[0].startswith("bsmc: error:") and BAD[i][1] in lines[0], lines[0]
+    assert rc == 2
+    assert not (tmp / out_file).exists()
