@@ -83,22 +83,50 @@ def test_exact_variant_enforces_every_backstepping_step(switch, with_reference):
     assert np.max(np.abs(np.asarray(s_dot))) > 0.5
 
 
-def test_paper_variant_enforces_s4_reaching_law_but_omits_the_frozen_term():
-    """Paper variant: ṡ4 and ṡ1 still follow their laws exactly (U is solved for the computed
-    ṡ4 with θ2 frozen inside Γ̂1 only up to the s3 level); ṡ3 differs from its design equation
-    by exactly the frozen term −(∂θ1*/∂θ2)·θ̇2, which vanishes when θ̇2 = 0."""
+def test_paper_variant_freezes_theta2_inside_gamma1_hat_only():
+    """Paper variant (Γ̂1 = Γ1(θ1, θ2) with θ2 held while θ1* is differentiated). Along the
+    nominal closed loop, computed independently as in the test above:
+
+        ṡ1 = s2 − η1 s1 − γ1 sgn(s1)                                   (exact)
+        ṡ2 = −s1 − η2 s2 − γ2 sgn(s2) + Γ1 (tanθ1 − tanθ1*)            (exact)
+        ṡ3 = s4 − η3 s3 − γ3 sgn(s3) + sinθ1* cosθ1* / Γ1 · ∂Γ1/∂θ2 · θ̇2
+
+    The last term is precisely the omitted one: −(∂θ1*/∂θ2 through Γ̂1)·θ̇2, with
+    ∂Γ1/∂θ2 = 8 l θ2 / (3 cosθ1). A stop_gradient freeze or an unfrozen Γ̂1 breaks it."""
     ctrl = BSMC(variant="paper")
     params = CartPoleParams()
     eta, gamma = ctrl.gains.eta, ctrl.gains.gamma
-    x = jnp.array([0.3, -0.2, 0.25, 0.4])
-    t = jnp.asarray(0.0)
-    rate = _closed_loop_rate(ctrl, params, x, t)
-    s, s_dot = jax.jvp(lambda x: ctrl(x, t).s, (x,), (rate,))
+    rng = np.random.default_rng(5)
+    xs = jnp.asarray(rng.uniform([-1, -1, -0.6, -1], [1, 1, 0.6, 1], size=(10, 4)))
+    ts = jnp.zeros(10)
+
+    def s_and_rate(x, t):
+        rate = _closed_loop_rate(ctrl, params, x, t)
+        s, s_dot = jax.jvp(lambda x, t: ctrl(x, t).s, (x, t), (rate, jnp.ones_like(t)))
+        return s, s_dot, rate
+
+    s, s_dot, rate = jax.jit(jax.vmap(s_and_rate))(xs, ts)
     sg = jnp.tanh(s / 0.01)
-    np.testing.assert_allclose(s_dot[0], s[1] - eta[0] * s[0] - gamma[0] * sg[0], rtol=1e-9)
-    design_s3 = s[3] - eta[2] * s[2] - gamma[2] * sg[2]
-    # Here θ̇2 ≠ 0, so the omitted term shows up in ṡ3 (it is not a numerical artefact).
-    assert abs(float(s_dot[2] - design_s3)) > 1e-4
+    rf = ctrl.system
+    th1, th2, th2_dot = xs[:, 2], xs[:, 3], rate[:, 3]
+    th1s = th1 - s[:, 2]
+    G1 = rf.Gamma1(th1, th2)
+    dG1_dth2 = 8 * params.l * th2 / (3 * jnp.cos(th1))
+    expected = jnp.stack(
+        [
+            s[:, 1] - eta[0] * s[:, 0] - gamma[0] * sg[:, 0],
+            -s[:, 0] - eta[1] * s[:, 1] - gamma[1] * sg[:, 1] + G1 * (jnp.tan(th1) - jnp.tan(th1s)),
+            s[:, 3]
+            - eta[2] * s[:, 2]
+            - gamma[2] * sg[:, 2]
+            + jnp.sin(th1s) * jnp.cos(th1s) / G1 * dG1_dth2 * th2_dot,
+        ],
+        axis=1,
+    )
+    np.testing.assert_allclose(s_dot[:, :3], expected, rtol=1e-9, atol=1e-9)
+    # The frozen term is not negligible at these states, so the check has teeth.
+    frozen = jnp.sin(th1s) * jnp.cos(th1s) / G1 * dG1_dth2 * th2_dot
+    assert float(jnp.max(jnp.abs(frozen))) > 1e-2
 
 
 def _numpy_plant(x, force, P):
