@@ -55,9 +55,12 @@ class Trajectory(NamedTuple):
     max_abs_u_demand: Array
 
 
-def rk4_step(f: Callable[[Array, Array], Array], t: Array, x: Array, dt: float) -> Array:
-    """One classical Runge–Kutta step of ``ẋ = f(t, x)``."""
-    k1 = f(t, x)
+def rk4_step(
+    f: Callable[[Array, Array], Array], t: Array, x: Array, dt: float, k1: Array | None = None
+) -> Array:
+    """One classical Runge–Kutta step of ``ẋ = f(t, x)``; ``k1 = f(t, x)`` may be passed in
+    when the caller already has it."""
+    k1 = f(t, x) if k1 is None else k1
     k2 = f(t + 0.5 * dt, x + 0.5 * dt * k1)
     k3 = f(t + 0.5 * dt, x + 0.5 * dt * k2)
     k4 = f(t + dt, x + dt * k3)
@@ -173,22 +176,21 @@ def _simulate(controller, scenario, plant, limits, *, n: int, dt: float, mode: s
     def rhs_held(u: Array) -> Callable[[Array, Array], Array]:
         return lambda t, x: cart_pole_dynamics(true_plant, x, u + scenario.force(t))
 
-    def rhs_continuous(t: Array, x: Array) -> tuple[Array, Array]:
-        u, out = control(x, t)
-        return cart_pole_dynamics(true_plant, x, u + scenario.force(t)), out.ok
-
     def advance(carry: _Carry, t: Array, u: Array) -> tuple[Array, Array]:
-        """RK4 step from the carry's state; returns the new state and a law-domain flag."""
+        """RK4 step from the carry's state; returns the new state and a law-domain flag.
+
+        ``u`` is the law at the step's start; continuous mode reuses it as the first stage."""
+        f_held = rhs_held(u)
         if mode == "sampled":
-            return rk4_step(rhs_held(u), t, carry.x, dt), jnp.array(True)
+            return rk4_step(f_held, t, carry.x, dt), jnp.array(True)
         oks = []
 
         def f(tt: Array, xx: Array) -> Array:
-            dx, ok = rhs_continuous(tt, xx)
-            oks.append(ok)
-            return dx
+            u_stage, out = control(xx, tt)
+            oks.append(out.ok)
+            return cart_pole_dynamics(true_plant, xx, u_stage + scenario.force(tt))
 
-        x_next = rk4_step(f, t, carry.x, dt)
+        x_next = rk4_step(f, t, carry.x, dt, k1=f_held(t, carry.x))
         return x_next, jnp.all(jnp.stack(oks))
 
     def step(carry: _Carry, i: Array) -> tuple[_Carry, tuple]:
