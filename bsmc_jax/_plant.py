@@ -63,7 +63,13 @@ def rho(params: CartPoleParams, theta: ArrayLike) -> Array:
     return 4.0 / 3.0 * params.total_mass - params.m * c * c
 
 
-def cart_pole_dynamics(params: CartPoleParams, x: ArrayLike, force: ArrayLike) -> Array:
+def cart_pole_dynamics(
+    params: CartPoleParams,
+    x: ArrayLike,
+    force: ArrayLike,
+    delta2: ArrayLike = 0.0,
+    delta4: ArrayLike = 0.0,
+) -> Array:
     """State derivative of the cart-pendulum (SPEC §1).
 
     With generalised forces ``Q_p = force − b_c ṗ`` and ``Q_θ = −b_p θ̇``::
@@ -72,12 +78,16 @@ def cart_pole_dynamics(params: CartPoleParams, x: ArrayLike, force: ArrayLike) -
         p̈  = ((4/3) U − m g sinθ cosθ − cosθ Q_θ / l) / ρ(θ)
         θ̈  = ((M+m) (g sinθ + Q_θ / (m l)) − cosθ U) / (l ρ(θ))
 
-    Without friction these are paper eq. 27 with the sign of ``(4/3)U`` corrected.
+    Without friction these are paper eq. 27 with the sign of ``(4/3)U`` corrected. The
+    regular-form perturbations enter as ``ẏ2 += δ2`` and ``θ̈ += δ4``, i.e.
+    ``θ̈ += δ4`` and ``p̈ += δ2 − 4l δ4 / (3 cosθ)`` (SPEC §2, §4).
 
     Args:
         params: plant parameters.
         x: state ``(p, ṗ, θ, θ̇)``, shape ``(4,)``; θ is measured from upright [rad].
         force: total horizontal force on the cart [N] (control input plus disturbance).
+        delta2: unmatched perturbation of ``ẏ2`` [m/s²].
+        delta4: matched perturbation of ``θ̈`` [rad/s²].
 
     Returns:
         ``(ṗ, p̈, θ̇, θ̈)``, shape ``(4,)``.
@@ -91,7 +101,8 @@ def cart_pole_dynamics(params: CartPoleParams, x: ArrayLike, force: ArrayLike) -
     Q_theta = -params.b_p * theta_dot
     U = Q_p + m * l * theta_dot**2 * s
     p_ddot = (4.0 / 3.0 * U - m * g * s * c - c * Q_theta / l) / r
-    theta_ddot = ((M + m) * (g * s + Q_theta / (m * l)) - c * U) / (l * r)
+    theta_ddot = ((M + m) * (g * s + Q_theta / (m * l)) - c * U) / (l * r) + delta4
+    p_ddot = p_ddot + delta2 - 4.0 * l * delta4 / (3.0 * c)
     return jnp.stack([p_dot, p_ddot, theta_dot, theta_ddot])
 
 

@@ -14,6 +14,13 @@ from ._plant import CartPoleParams
 
 DISTURBANCE_PRESETS = ("paper", "none")
 
+#: Number of sinusoids in each of δ2(t) and δ4(t).
+N_DELTA_TERMS = 2
+
+
+def _zeros(n: int):
+    return dataclasses.field(default_factory=lambda: np.zeros(n))
+
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
@@ -36,6 +43,14 @@ class Scenario:
         M_scale, m_scale, l_scale: true/nominal ratios of cart mass, rod mass, half-length.
         b_c: viscous cart friction of the true plant [N·s/m].
         b_p: viscous pivot friction of the true plant [N·m·s/rad].
+        delta2_amp, delta2_omega, delta2_phase: ``δ2(t) = Σ a_i sin(ω_i t + φ_i)``, the
+            unmatched term added to ``ẏ2`` [m/s²], shape ``(N_DELTA_TERMS,)`` each.
+        delta4_amp, delta4_omega, delta4_phase: ``δ4(t)``, the matched term added to
+            ``θ̇2 = θ̈`` [rad/s²].
+        noise_std: standard deviation of Gaussian measurement noise on ``(p, ṗ, θ, θ̇)`` as
+            seen by the controller, shape ``(4,)``; the plant is not affected.
+        key: raw PRNG key data (``jax.random.key_data``) for this scenario's noise, shape
+            ``(2,)`` uint32.
     """
 
     x0: ArrayLike = dataclasses.field(default_factory=lambda: np.array([0.0, 0.0, 0.5, 0.0]))
@@ -50,12 +65,37 @@ class Scenario:
     l_scale: ArrayLike = 1.0
     b_c: ArrayLike = 0.0
     b_p: ArrayLike = 0.0
+    delta2_amp: ArrayLike = _zeros(N_DELTA_TERMS)
+    delta2_omega: ArrayLike = _zeros(N_DELTA_TERMS)
+    delta2_phase: ArrayLike = _zeros(N_DELTA_TERMS)
+    delta4_amp: ArrayLike = _zeros(N_DELTA_TERMS)
+    delta4_omega: ArrayLike = _zeros(N_DELTA_TERMS)
+    delta4_phase: ArrayLike = _zeros(N_DELTA_TERMS)
+    noise_std: ArrayLike = _zeros(4)
+    key: ArrayLike = dataclasses.field(default_factory=lambda: np.zeros(2, np.uint32))
 
     def force(self, t: ArrayLike) -> Array:
         """Disturbance force on the cart at time ``t`` [N]."""
         on = (t >= self.t_on) & (t <= self.t_off)
         wave = self.amplitude * jnp.cos(self.omega * t + self.phase)
         return jnp.where(on, wave, jnp.zeros_like(wave)) + self.bias
+
+    def deltas(self, t: ArrayLike) -> tuple[Array, Array]:
+        """``(δ2(t), δ4(t))``: the regular-form perturbations of SPEC §4 at time ``t``."""
+
+        def series(a, w, ph):
+            return jnp.sum(jnp.asarray(a) * jnp.sin(jnp.asarray(w) * t + jnp.asarray(ph)))
+
+        return (
+            series(self.delta2_amp, self.delta2_omega, self.delta2_phase),
+            series(self.delta4_amp, self.delta4_omega, self.delta4_phase),
+        )
+
+    def measurement_noise(self, step: ArrayLike, dtype) -> Array:
+        """Noise on the state seen by the controller at integration step ``step``; the same
+        step always gets the same noise, so a scenario replays exactly."""
+        k = jax.random.fold_in(jax.random.wrap_key_data(jnp.asarray(self.key, jnp.uint32)), step)
+        return jnp.asarray(self.noise_std, dtype) * jax.random.normal(k, (4,), dtype)
 
     def plant(self, nominal: CartPoleParams) -> CartPoleParams:
         """The true plant of this scenario."""

@@ -141,7 +141,17 @@ def simulate(
     plant = CartPoleParams() if plant is None else plant
     _check_concrete_limits(scenario, theta_max)
     limits = (u_max, theta_max, p_max, coeff_min)
-    return _simulate(controller, scenario, plant, limits, n=n, dt=float(dt), mode=mode, k=decimate)
+    return _simulate(
+        controller,
+        scenario,
+        plant,
+        limits,
+        n=n,
+        dt=float(dt),
+        mode=mode,
+        k=decimate,
+        features=scenario_features(scenario),
+    )
 
 
 def _check_concrete_limits(scenario: Scenario, theta_max: Any) -> None:
@@ -162,42 +172,108 @@ def _check_concrete_limits(scenario: Scenario, theta_max: Any) -> None:
         )
 
 
-@functools.partial(jax.jit, static_argnames=("n", "dt", "mode", "k"))
-def _simulate(controller, scenario, plant, limits, *, n: int, dt: float, mode: str, k: int):
+class Sample(NamedTuple):
+    """What one step shows: the state at ``t``, the input applied from ``t``, the controller's
+    sliding variables and ``U`` coefficient, and whether the run was still live at ``t``."""
+
+    t: Array
+    x: Array
+    u: Array
+    s: Array
+    coeff: Array
+    live: Array
+
+
+class Features(NamedTuple):
+    """Static switches for the optional scenario terms (skipped when all zero, to save work)."""
+
+    deltas: bool = True
+    noise: bool = True
+
+
+def scenario_features(scenario: Scenario) -> Features:
+    """Which optional terms a concrete scenario (or batch) uses; all of them when traced."""
+    try:
+        deltas = bool(
+            np.any(np.asarray(scenario.delta2_amp) != 0)
+            or np.any(np.asarray(scenario.delta4_amp) != 0)
+        )
+        noise = bool(np.any(np.asarray(scenario.noise_std) != 0))
+    except (jax.errors.ConcretizationTypeError, jax.errors.TracerArrayConversionError):
+        return Features()
+    return Features(deltas=deltas, noise=noise)
+
+
+def closed_loop(
+    controller: Controller,
+    scenario: Scenario,
+    plant: CartPoleParams,
+    limits: tuple,
+    *,
+    dt: float,
+    mode: str,
+    features: Features,
+) -> tuple[_Carry, Callable[[_Carry, Array], tuple[_Carry, Sample]], Callable]:
+    """The closed loop of one scenario as a scan body.
+
+    Returns ``(init, step, sample_at)``: ``step(carry, i)`` advances from step ``i`` to
+    ``i + 1`` and returns the :class:`Sample` at step ``i``; ``sample_at(carry, i)`` is that
+    sample without advancing (for the final one). Divergence freezes the state (SPEC §5).
+    """
     u_max, theta_max, p_max, coeff_min = limits
     x0 = jnp.asarray(scenario.x0)
     dtype = x0.dtype
     true_plant = scenario.plant(plant)
 
-    def control(x: Array, t: Array) -> tuple[Array, ControlOutput]:
-        out = controller(x, t)
+    def rates(x: Array, u: Array, t: Array) -> Array:
+        if features.deltas:
+            d2, d4 = scenario.deltas(t)
+            return cart_pole_dynamics(true_plant, x, u + scenario.force(t), d2, d4)
+        return cart_pole_dynamics(true_plant, x, u + scenario.force(t))
+
+    def control(x: Array, t: Array, noise: Array | None) -> tuple[Array, ControlOutput]:
+        out = controller(x if noise is None else x + noise, t)
         return jnp.clip(out.u, -u_max, u_max), out
 
-    def rhs_held(u: Array) -> Callable[[Array, Array], Array]:
-        return lambda t, x: cart_pole_dynamics(true_plant, x, u + scenario.force(t))
+    def advance(x: Array, t: Array, u: Array, noise: Array | None) -> tuple[Array, Array]:
+        """RK4 step; returns the new state and whether the law stayed in its domain.
 
-    def advance(carry: _Carry, t: Array, u: Array) -> tuple[Array, Array]:
-        """RK4 step from the carry's state; returns the new state and a law-domain flag.
-
-        ``u`` is the law at the step's start; continuous mode reuses it as the first stage."""
-        f_held = rhs_held(u)
+        ``u`` is the law at the step's start; continuous mode reuses it as the first stage
+        and holds the step's measurement noise over its stages."""
+        k1 = rates(x, u, t)
         if mode == "sampled":
-            return rk4_step(f_held, t, carry.x, dt), jnp.array(True)
+            return rk4_step(lambda tt, xx: rates(xx, u, tt), t, x, dt, k1=k1), jnp.array(True)
         oks = []
 
         def f(tt: Array, xx: Array) -> Array:
-            u_stage, out = control(xx, tt)
+            u_stage, out = control(xx, tt, noise)
             oks.append(out.ok)
-            return cart_pole_dynamics(true_plant, xx, u_stage + scenario.force(tt))
+            return rates(xx, u_stage, tt)
 
-        x_next = rk4_step(f, t, carry.x, dt, k1=f_held(t, carry.x))
+        x_next = rk4_step(f, t, x, dt, k1=k1)
         return x_next, jnp.all(jnp.stack(oks))
 
-    def step(carry: _Carry, i: Array) -> tuple[_Carry, tuple]:
-        t = i.astype(dtype) * dt
-        u, out = control(carry.x, t)
+    def evaluate(carry: _Carry, i: Array) -> tuple[Array, Array, ControlOutput, Array | None]:
+        t = jnp.asarray(i).astype(dtype) * dt
+        noise = scenario.measurement_noise(i, dtype) if features.noise else None
+        u, out = control(carry.x, t, noise)
+        return t, u, out, noise
+
+    def sample(carry: _Carry, t: Array, u: Array, out: ControlOutput) -> Sample:
         live = ~carry.diverged
-        x_next, law_ok = advance(carry, t, u)
+        return Sample(
+            t=t,
+            x=carry.x,
+            u=jnp.where(live, u, jnp.zeros_like(u)),
+            s=jnp.where(live, out.s, jnp.zeros_like(out.s)),
+            coeff=out.coeff,
+            live=live,
+        )
+
+    def step(carry: _Carry, i: Array) -> tuple[_Carry, Sample]:
+        t, u, out, noise = evaluate(carry, i)
+        live = ~carry.diverged
+        x_next, law_ok = advance(carry.x, t, u, noise)
         bad = (
             ~jnp.all(jnp.isfinite(x_next))
             | ~law_ok
@@ -206,9 +282,8 @@ def _simulate(controller, scenario, plant, limits, *, n: int, dt: float, mode: s
             | (jnp.abs(x_next[0]) >= p_max)
         )
         diverged = carry.diverged | bad
-        x_new = jnp.where(diverged, carry.x, x_next)
         new_carry = _Carry(
-            x=x_new,
+            x=jnp.where(diverged, carry.x, x_next),
             diverged=diverged,
             t_diverged=jnp.where(bad & live, t + dt, carry.t_diverged),
             min_abs_coeff=jnp.where(
@@ -218,23 +293,11 @@ def _simulate(controller, scenario, plant, limits, *, n: int, dt: float, mode: s
                 live, jnp.maximum(carry.max_abs_u_demand, jnp.abs(out.u)), carry.max_abs_u_demand
             ),
         )
-        return new_carry, _record(carry, t, u, out)
+        return new_carry, sample(carry, t, u, out)
 
-    def _record(carry: _Carry, t: Array, u: Array, out: ControlOutput) -> tuple:
-        live = ~carry.diverged
-        zero = jnp.zeros_like(u)
-        return (
-            t,
-            carry.x,
-            jnp.where(live, u, zero),
-            jnp.where(live, out.s, jnp.zeros_like(out.s)),
-            out.coeff,
-        )
-
-    def final_record(carry: _Carry, i: int) -> tuple:
-        t = jnp.asarray(i, dtype=dtype) * dt
-        u, out = control(carry.x, t)
-        return _record(carry, t, u, out)
+    def sample_at(carry: _Carry, i: Array) -> Sample:
+        t, u, out, _ = evaluate(carry, i)
+        return sample(carry, t, u, out)
 
     init = _Carry(
         x=x0,
@@ -243,13 +306,27 @@ def _simulate(controller, scenario, plant, limits, *, n: int, dt: float, mode: s
         min_abs_coeff=jnp.asarray(jnp.inf, dtype=dtype),
         max_abs_u_demand=jnp.zeros((), dtype=dtype),
     )
+    return init, step, sample_at
 
-    n_chunks, rem = divmod(n, k)
+
+def is_singular(carry: _Carry, limits: tuple) -> Array:
+    u_max, _, _, coeff_min = limits
+    return (carry.min_abs_coeff < coeff_min) | (carry.max_abs_u_demand > u_max)
+
+
+@functools.partial(jax.jit, static_argnames=("n", "dt", "mode", "k", "features"))
+def _simulate(
+    controller, scenario, plant, limits, *, n: int, dt: float, mode: str, k: int, features
+):
+    init, step, sample_at = closed_loop(
+        controller, scenario, plant, limits, dt=dt, mode=mode, features=features
+    )
     # Rematerialise each step in reverse mode: O(steps) memory for the carry only, and a much
     # smaller program to compile than with every stage's residuals stored.
     step_ckpt = jax.checkpoint(step)
+    n_chunks, rem = divmod(n, k)
 
-    def chunk(carry: _Carry, j: Array) -> tuple[_Carry, tuple]:
+    def chunk(carry: _Carry, j: Array) -> tuple[_Carry, Sample]:
         carry, recs = jax.lax.scan(step_ckpt, carry, j * k + jnp.arange(k))
         return carry, jax.tree.map(lambda r: r[0], recs)
 
@@ -261,19 +338,17 @@ def _simulate(controller, scenario, plant, limits, *, n: int, dt: float, mode: s
         carry, tail = jax.lax.scan(step_ckpt, carry, n_chunks * k + jnp.arange(rem))
         last = jax.tree.map(lambda r: r[0], tail)
     else:
-        last = final_record(carry, n)
+        last = sample_at(carry, n)
     recs = jax.tree.map(lambda a, b: jnp.concatenate([a, b[None]]), recs, last)
-    t, x, u, s, coeff = recs
-    singular = (carry.min_abs_coeff < coeff_min) | (carry.max_abs_u_demand > u_max)
     return Trajectory(
-        t=t,
-        x=x,
-        u=u,
-        s=s,
-        coeff=coeff,
+        t=recs.t,
+        x=recs.x,
+        u=recs.u,
+        s=recs.s,
+        coeff=recs.coeff,
         diverged=carry.diverged,
         t_diverged=carry.t_diverged,
-        singular=singular,
+        singular=is_singular(carry, limits),
         min_abs_coeff=carry.min_abs_coeff,
         max_abs_u_demand=carry.max_abs_u_demand,
     )

@@ -66,3 +66,19 @@ def test_paper_sign_typo_would_break_the_regular_form():
     a = jax.jvp(rf.to_regular, (x,), (typo_dynamics(params, x, 0.0),))[1][1]
     b = jax.jvp(rf.to_regular, (x,), (typo_dynamics(params, x, 10.0),))[1][1]
     assert abs(float(a - b)) > 1.0
+
+
+def test_deltas_enter_the_regular_form_as_specified():
+    """δ2 adds to ẏ2 and δ4 to θ̇2 (SPEC §4), through the physical plant's p̈, θ̈."""
+    params = CartPoleParams()
+    rf = CartPoleRegularForm(params)
+    for x in STATES[:20]:
+        x = jnp.asarray(x)
+
+        def rates(d2, d4, x=x):
+            xdot = cart_pole_dynamics(params, x, 3.0, d2, d4)
+            return jax.jvp(rf.to_regular, (x,), (xdot,))[1]
+
+        base = rates(0.0, 0.0)
+        np.testing.assert_allclose(rates(0.7, 0.0) - base, [0, 0.7, 0, 0], atol=1e-11)
+        np.testing.assert_allclose(rates(0.0, -1.3) - base, [0, 0, 0, -1.3], atol=1e-11)

@@ -136,3 +136,28 @@ def test_out_of_domain_initial_state_raises():
         BSMC(variant="fancy")
     with pytest.raises(ValueError, match="switching"):
         BSMC(switching="relay")
+
+
+def test_measurement_noise_is_reproducible_and_only_seen_by_the_controller():
+    key = np.asarray(jax.random.key_data(jax.random.key(7)))
+    noisy = Scenario(
+        x0=np.array([0.0, 0.0, 0.3, 0.0]), noise_std=np.array([0.01, 0, 0.01, 0]), key=key
+    )
+    a = simulate(BSMC(), noisy, T=T, dt=DT)
+    b = simulate(BSMC(), noisy, T=T, dt=DT)
+    clean = simulate(BSMC(), Scenario(x0=np.array([0.0, 0.0, 0.3, 0.0])), T=T, dt=DT)
+    np.testing.assert_array_equal(a.x, b.x)
+    assert float(np.max(np.abs(np.asarray(a.u - clean.u)))) > 1e-3
+    # The recorded state is the true state: the first sample is the noise-free x0.
+    np.testing.assert_array_equal(a.x[0], noisy.x0)
+    other = simulate(
+        BSMC(),
+        Scenario(
+            x0=noisy.x0,
+            noise_std=noisy.noise_std,
+            key=np.asarray(jax.random.key_data(jax.random.key(8))),
+        ),
+        T=T,
+        dt=DT,
+    )
+    assert float(np.max(np.abs(np.asarray(other.u - a.u)))) > 1e-3
