@@ -163,7 +163,11 @@ def metrics_table(m: Any, disturbed: bool) -> str:
     ]
     if disturbed:
         rows += [
-            ("Disturbance peak |e|", m.pendulum_disturbance_peak, m.cart_disturbance_peak),
+            (
+                "Disturbance peak |e|",
+                m.pendulum_disturbance.peak_abs,
+                m.cart_disturbance.peak_abs,
+            ),
             ("Recovery time [s]", m.pendulum_recovery_time, m.cart_recovery_time),
         ]
     lines = [f"{'Specification':<22}{'Pendulum θ [rad]':>18}{'Cart p [m]':>14}"]

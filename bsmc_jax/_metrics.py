@@ -148,8 +148,9 @@ class TrajectoryMetrics(NamedTuple):
     Attributes:
         pendulum: :class:`SignalMetrics` of ``θ`` [rad] on the transient window ``[0, t_on)``.
         cart: :class:`SignalMetrics` of ``p`` [m] on the transient window.
-        pendulum_disturbance_peak: ``max |θ|`` on ``[t_on, T]`` [rad] (NaN if no disturbance).
-        cart_disturbance_peak: ``max |p|`` on ``[t_on, T]`` [m].
+        pendulum_disturbance: ``θ`` on the disturbance window ``[t_on, T]``; its
+            ``peak_abs`` is the peak deviation (NaN everywhere if there is no such window).
+        cart_disturbance: ``p`` on the disturbance window.
         pendulum_recovery_time: settling time of ``θ`` on ``[t_off, T]`` [s].
         cart_recovery_time: settling time of ``p`` on ``[t_off, T]`` [s].
         input: :class:`InputMetrics` over the whole horizon.
@@ -157,8 +158,8 @@ class TrajectoryMetrics(NamedTuple):
 
     pendulum: SignalMetrics
     cart: SignalMetrics
-    pendulum_disturbance_peak: Array
-    cart_disturbance_peak: Array
+    pendulum_disturbance: SignalMetrics
+    cart_disturbance: SignalMetrics
     pendulum_recovery_time: Array
     cart_recovery_time: Array
     input: InputMetrics
@@ -180,16 +181,11 @@ def trajectory_metrics(
     transient = t < scenario.t_on
     disturbance = t >= scenario.t_on
     after = t >= scenario.t_off
-    nan = jnp.asarray(jnp.nan, t.dtype)
-
-    def peak(e: Array) -> Array:
-        return jnp.where(jnp.any(disturbance), jnp.max(jnp.where(disturbance, jnp.abs(e), 0)), nan)
-
     return TrajectoryMetrics(
         pendulum=signal_metrics(t, theta, transient, band_theta),
         cart=signal_metrics(t, p, transient, band_p),
-        pendulum_disturbance_peak=peak(theta),
-        cart_disturbance_peak=peak(p),
+        pendulum_disturbance=signal_metrics(t, theta, disturbance, band_theta),
+        cart_disturbance=signal_metrics(t, p, disturbance, band_p),
         pendulum_recovery_time=signal_metrics(t, theta, after, band_theta).settling_time,
         cart_recovery_time=signal_metrics(t, p, after, band_p).settling_time,
         input=input_metrics(traj.u[:-1], t[1] - t[0]),
