@@ -7,6 +7,11 @@ plant → regular form → control law → simulator → metrics → gains file.
 
 import importlib.metadata
 
+from ._batch import BatchResult as BatchResult
+from ._batch import metric_columns as metric_columns
+from ._batch import scenario_columns as scenario_columns
+from ._batch import simulate_batch as simulate_batch
+from ._batch import summarize as summarize
 from ._controller import BSMC as BSMC
 from ._controller import SWITCHING_KINDS as SWITCHING_KINDS
 from ._controller import VARIANTS as VARIANTS
@@ -32,6 +37,10 @@ from ._plant import cart_pole_dynamics as cart_pole_dynamics
 from ._plant import total_energy as total_energy
 from ._regular_form import CartPoleRegularForm as CartPoleRegularForm
 from ._regular_form import RegularForm as RegularForm
+from ._sampler import ScenarioRanges as ScenarioRanges
+from ._sampler import load_ranges as load_ranges
+from ._sampler import parse_ranges as parse_ranges
+from ._sampler import sample_scenarios as sample_scenarios
 from ._scenario import Scenario as Scenario
 from ._scenario import paper_scenario as paper_scenario
 from ._simulate import MODES as MODES
@@ -39,6 +48,8 @@ from ._simulate import Trajectory as Trajectory
 from ._simulate import num_steps as num_steps
 from ._simulate import rk4_step as rk4_step
 from ._simulate import simulate as simulate
+from ._streaming import StreamResult as StreamResult
+from ._streaming import stream_metrics as stream_metrics
 
 try:
     __version__ = importlib.metadata.version("bsmc_jax")

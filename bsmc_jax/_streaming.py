@@ -148,6 +148,7 @@ class StreamResult(NamedTuple):
     singular: Array
     min_abs_coeff: Array
     max_abs_u_demand: Array
+    recovery_window: Array
 
 
 def stream_metrics(
@@ -275,4 +276,5 @@ def stream_metrics(
         singular=is_singular(carry, limits),
         min_abs_coeff=carry.min_abs_coeff,
         max_abs_u_demand=carry.max_abs_u_demand,
+        recovery_window=streams.signals[4].started,
     )
