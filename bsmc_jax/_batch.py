@@ -147,6 +147,13 @@ def simulate_batch(
     chunk = B if chunk is None else chunk
     if not isinstance(chunk, int) or chunk < 1:
         raise ValueError(f"chunk must be a positive integer, got {chunk!r}")
+    ids = None
+    if record is not None and len(record) > 0:
+        ids = np.asarray(record, dtype=int)
+        if np.any(ids < 0) or np.any(ids >= B):
+            raise ValueError(f"record indices must be in [0, {B}), got {ids.tolist()}")
+    if not isinstance(decimate, int) or decimate < 1:
+        raise ValueError(f"decimate must be a positive integer, got {decimate!r}")
     plant = CartPoleParams() if plant is None else plant
     _check_concrete_limits(scenarios, theta_max)
     scenarios = jax.tree.map(np.asarray, scenarios)
@@ -172,11 +179,8 @@ def simulate_batch(
             progress(start + keep, B)
     res = jax.tree.map(lambda *a: np.concatenate(a), *parts)
 
-    trajectories = ids = None
+    trajectories = None
     if record is not None and len(record) > 0:
-        ids = np.asarray(record, dtype=int)
-        if np.any(ids < 0) or np.any(ids >= B):
-            raise ValueError(f"record indices must be in [0, {B}), got {ids.tolist()}")
         subset = _take(scenarios, ids)
         sim = jax.vmap(
             lambda s: _simulate(

@@ -1,0 +1,181 @@
+"""Batches (SPEC §4–§6): sampler, streaming metrics, vmap vs single runs, sharding, divergence."""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from bsmc_jax import (
+    BSMC,
+    Scenario,
+    ScenarioRanges,
+    load_ranges,
+    metric_columns,
+    parse_ranges,
+    sample_scenarios,
+    simulate,
+    simulate_batch,
+    summarize,
+    trajectory_metrics,
+)
+
+T, DT = 12.0, 1e-2
+RANGES = ScenarioRanges(t_on=(3.0, 6.0), duration=(1.0, 3.0), p0=(-0.02, 0.02))
+
+
+@pytest.fixture(scope="module")
+def scenarios():
+    return sample_scenarios(jax.random.key(0), 6, RANGES)
+
+
+@pytest.fixture(scope="module")
+def batch(scenarios):
+    return simulate_batch(BSMC(), scenarios, T=T, dt=DT, chunk=4, record=[1, 4], decimate=1)
+
+
+def _leaves(tree):
+    return [np.asarray(v) for v in jax.tree.leaves(tree)]
+
+
+def test_streaming_metrics_equal_stored_trajectory_metrics(scenarios, batch):
+    """Each scenario's streamed metrics (vmapped, chunked, padded) equal the metrics computed
+    from the stored trajectory of that scenario simulated on its own."""
+    names = list(metric_columns(batch.metrics))
+    for i in range(6):
+        sc = jax.tree.map(lambda a, i=i: a[i], scenarios)
+        traj = simulate(BSMC(), sc, T=T, dt=DT)
+        ref = metric_columns(
+            jax.tree.map(lambda a: np.asarray(a)[None], trajectory_metrics(traj, sc))
+        )
+        for name in names:
+            np.testing.assert_allclose(
+                metric_columns(batch.metrics)[name][i],
+                ref[name][0],
+                rtol=1e-10,
+                atol=1e-12,
+                err_msg=f"scenario {i}: {name}",
+            )
+        assert bool(batch.diverged[i]) == bool(traj.diverged)
+        np.testing.assert_allclose(batch.max_abs_u_demand[i], traj.max_abs_u_demand, rtol=1e-12)
+    # The rise-time branch for a cart starting at rest (re-simulated segment) was exercised.
+    cart = metric_columns(batch.metrics)
+    assert np.any(np.abs(np.asarray(scenarios.x0)[:, 0]) < 0.1 * cart["cart.peak_abs"])
+
+
+def test_recorded_trajectories_are_the_single_runs(scenarios, batch):
+    assert list(batch.trajectory_ids) == [1, 4]
+    for j, i in enumerate([1, 4]):
+        sc = jax.tree.map(lambda a, i=i: a[i], scenarios)
+        traj = simulate(BSMC(), sc, T=T, dt=DT)
+        np.testing.assert_allclose(batch.trajectories.x[j], traj.x, rtol=1e-12, atol=1e-12)
+
+
+def test_same_seed_same_batch_and_other_seed_differs():
+    a = sample_scenarios(jax.random.key(3), 50)
+    b = sample_scenarios(jax.random.key(3), 50)
+    c = sample_scenarios(jax.random.key(4), 50)
+    for x, y in zip(_leaves(a), _leaves(b), strict=True):
+        np.testing.assert_array_equal(x, y)
+    assert not np.array_equal(np.asarray(a.x0), np.asarray(c.x0))
+
+
+def test_samples_respect_ranges():
+    r = ScenarioRanges(theta0=(0.1, 0.2), amplitude=(0.3, 0.3), M_scale=(0.9, 1.1))
+    s = sample_scenarios(jax.random.key(0), 500, r)
+    th = np.asarray(s.x0)[:, 2]
+    assert th.min() >= 0.1 and th.max() <= 0.2 and th.std() > 0.02
+    np.testing.assert_allclose(s.amplitude, 0.3)
+    assert np.all(np.asarray(s.t_off) >= np.asarray(s.t_on))
+    assert 0.9 <= np.asarray(s.M_scale).min() and np.asarray(s.M_scale).max() <= 1.1
+
+
+def test_default_ranges_contain_the_paper_case():
+    r = ScenarioRanges()
+    assert r.amplitude[0] <= 0.3 <= r.amplitude[1] and r.omega[0] <= 1.0 <= r.omega[1]
+    assert r.theta0[0] <= -0.6 and r.theta0[1] >= 0.6 and r.t_on[0] <= 20 <= r.t_on[1]
+    assert r.M_scale == (0.8, 1.2) and r.l_scale == (0.8, 1.2)
+
+
+def test_unstable_scenarios_are_reported_and_statistics_stay_finite(scenarios):
+    wild = Scenario(x0=np.array([0.0, 0.0, 0.2, 0.0]), amplitude=900.0, omega=3.0, t_on=0.0)
+    mixed = jax.tree.map(
+        lambda a, w: np.concatenate([np.asarray(a)[:3], np.asarray(w)[None]]), scenarios, wild
+    )
+    res = simulate_batch(BSMC(), mixed, T=T, dt=DT)
+    assert list(res.diverged) == [False, False, False, True]
+    assert np.isfinite(res.t_diverged[3]) and not res.success[3]
+    s = summarize(res, mixed, worst=2)
+    assert s["n_diverged"] == 1 and s["worst"][0]["id"] == 3
+    text = json.dumps(s, allow_nan=False)  # no NaN anywhere in the summary
+    assert "NaN" not in text
+    st = s["metrics"]["pendulum.settling_time"]
+    assert st["count"] == 3 and np.isfinite(st["mean"])
+
+
+def test_sharded_equals_unsharded(tmp_path):
+    """Four forced host devices in a subprocess: the sharded batch equals the one-device run."""
+    code = textwrap.dedent(
+        """
+        import jax, numpy as np
+        jax.config.update("jax_enable_x64", True)
+        from bsmc_jax import BSMC, ScenarioRanges, sample_scenarios, simulate_batch
+        assert len(jax.devices()) == 4, jax.devices()
+        sc = sample_scenarios(jax.random.key(1), 10, ScenarioRanges(t_on=(2.0, 3.0)))
+        a = simulate_batch(BSMC(), sc, T=4.0, dt=0.02)
+        b = simulate_batch(BSMC(), sc, T=4.0, dt=0.02, devices=jax.devices()[:1])
+        for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+            np.testing.assert_allclose(x, y, rtol=1e-12, atol=1e-14)
+        print("ok", len(jax.tree.leaves(a)))
+        """
+    )
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4")
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=600
+    )
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert out.stdout.startswith("ok")
+
+
+@pytest.mark.parametrize(
+    "doc, match",
+    [
+        ({"theta0": [0.5, -0.5]}, "theta0.*low 0.5 > high -0.5"),
+        ({"noise_theta": [-0.1, 0.1]}, "noise_theta.*>= 0"),
+        ({"theta0": [-1.6, 0.2]}, "theta0.*π/2"),
+        ({"thetta0": [0, 1]}, "unknown range 'thetta0'"),
+        ({"M_scale": [0.0, 1.0]}, "M_scale.*> 0"),
+        ({"amplitude": [0, "x"]}, "amplitude.*finite"),
+        ({"amplitude": 1.0}, "amplitude.*pair"),
+        ([1, 2], "top level"),
+    ],
+)
+def test_bad_ranges_name_the_field(doc, match):
+    with pytest.raises(ValueError, match=match):
+        parse_ranges(doc)
+
+
+def test_ranges_file_round_trip(tmp_path):
+    r = ScenarioRanges(theta0=(-0.3, 0.3))
+    path = tmp_path / "r.json"
+    path.write_text(json.dumps(r.to_json()))
+    assert load_ranges(path) == r
+    path.write_text('{"theta0": [NaN, 1]}')
+    with pytest.raises(ValueError, match="finite"):
+        load_ranges(path)
+
+
+def test_bad_batch_settings():
+    sc = sample_scenarios(jax.random.key(0), 3)
+    with pytest.raises(ValueError, match="n must be"):
+        sample_scenarios(jax.random.key(0), 0)
+    with pytest.raises(ValueError, match="chunk"):
+        simulate_batch(BSMC(), sc, T=1.0, dt=0.1, chunk=0)
+    with pytest.raises(ValueError, match="record"):
+        simulate_batch(BSMC(), sc, T=1.0, dt=0.1, record=[5])
+    assert jnp.asarray(sc.x0).shape == (3, 4)
