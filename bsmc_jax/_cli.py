@@ -13,7 +13,7 @@ import os
 import sys
 import time
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import Any, NamedTuple, NoReturn
 
 EXIT_BAD_INPUT = 2
 CACHE_ENV = "BSMC_CACHE_DIR"
@@ -57,8 +57,33 @@ def _positive_int(name: str):
     return parse
 
 
+def _add_controller_options(p: argparse.ArgumentParser) -> None:
+    from . import SWITCHING_KINDS, VARIANTS
+
+    g = p.add_argument_group("controller")
+    g.add_argument("--gains", metavar="FILE", help="gains file (JSON, schema bsmc-gains/1)")
+    g.add_argument("--variant", choices=VARIANTS, help="law variant (default: paper)")
+    g.add_argument("--switching", choices=SWITCHING_KINDS, help="switching (default: tanh)")
+    g.add_argument("--epsilon", type=_finite("--epsilon"), help="boundary layer ε (default 0.01)")
+    g.add_argument("--u-max", type=_finite("--u-max"), help="actuator limit [N] (default: none)")
+
+
+def _add_numerics_options(p: argparse.ArgumentParser) -> None:
+    from . import MODES
+
+    n = p.add_argument_group("numerics")
+    n.add_argument("--T", type=_finite("--T"), default=40.0, help="horizon [s] (40)")
+    n.add_argument("--dt", type=_finite("--dt"), default=1e-3, help="RK4 step [s] (0.001)")
+    n.add_argument("--mode", choices=MODES, default="sampled", help="law timing (sampled)")
+    n.add_argument(
+        "--dtype", choices=("float64", "float32"), default="float64", help="precision (float64)"
+    )
+    n.add_argument(
+        "--theta-max", type=_finite("--theta-max"), default=1.4, help="divergence |θ| [rad] (1.4)"
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
-    from . import MODES, SWITCHING_KINDS, VARIANTS
     from ._scenario import DISTURBANCE_PRESETS
 
     parser = _Parser(
@@ -72,14 +97,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Simulate the cart-pendulum under BSMC for one scenario (default: the "
         "paper's test: theta0 = 0.5 rad, 0.3 cos t N on [20, 30] s, T = 40 s, Table 1 gains).",
     )
-    g = sim.add_argument_group("controller")
-    g.add_argument("--gains", metavar="FILE", help="gains file (JSON, schema bsmc-gains/1)")
-    g.add_argument("--variant", choices=VARIANTS, help="law variant (default: paper)")
-    g.add_argument(
-        "--switching", choices=SWITCHING_KINDS, help="switching function (default: tanh)"
-    )
-    g.add_argument("--epsilon", type=_finite("--epsilon"), help="boundary layer ε (default 0.01)")
-    g.add_argument("--u-max", type=_finite("--u-max"), help="actuator limit [N] (default: none)")
+    _add_controller_options(sim)
     s = sim.add_argument_group("scenario")
     s.add_argument("--p0", type=_finite("--p0"), default=0.0, help="cart position [m] (0)")
     s.add_argument("--p-dot0", type=_finite("--p-dot0"), default=0.0, help="cart speed [m/s] (0)")
@@ -93,16 +111,7 @@ def build_parser() -> argparse.ArgumentParser:
         default="paper",
         help="paper: 0.3 cos(t) N on [20, 30] s; none (default: paper)",
     )
-    n = sim.add_argument_group("numerics")
-    n.add_argument("--T", type=_finite("--T"), default=40.0, help="horizon [s] (40)")
-    n.add_argument("--dt", type=_finite("--dt"), default=1e-3, help="RK4 step [s] (0.001)")
-    n.add_argument("--mode", choices=MODES, default="sampled", help="law timing (sampled)")
-    n.add_argument(
-        "--dtype", choices=("float64", "float32"), default="float64", help="precision (float64)"
-    )
-    n.add_argument(
-        "--theta-max", type=_finite("--theta-max"), default=1.4, help="divergence |θ| [rad] (1.4)"
-    )
+    _add_numerics_options(sim)
     o = sim.add_argument_group("output")
     o.add_argument("--out", metavar="FILE.csv", help="write the trajectory as CSV")
     o.add_argument(
@@ -112,6 +121,27 @@ def build_parser() -> argparse.ArgumentParser:
         help="keep every K-th sample in --out (1)",
     )
     o.add_argument("--plot", metavar="FILE.png", help="plot p, θ, u and s1..s4 (Figs 2–5)")
+
+    bat = sub.add_parser(
+        "batch",
+        help="simulate many sampled scenarios and summarise the outcomes",
+        description="Simulate a seeded batch of scenarios (initial states, disturbances, plant "
+        "errors) under BSMC and report the distribution of the SPEC §6 metrics.",
+    )
+    _add_controller_options(bat)
+    b = bat.add_argument_group("scenarios")
+    b.add_argument("--n", type=_positive_int("--n"), default=4096, help="scenarios (4096)")
+    b.add_argument("--seed", type=int, default=0, help="sampler seed (0)")
+    b.add_argument("--ranges", metavar="FILE", help="sampling ranges (JSON); default ranges else")
+    _add_numerics_options(bat)
+    bat.add_argument(
+        "--chunk", type=_positive_int("--chunk"), default=1024, help="scenarios per call (1024)"
+    )
+    o = bat.add_argument_group("output")
+    o.add_argument("--out", metavar="FILE.csv", help="one row per scenario: parameters, metrics")
+    o.add_argument("--summary", metavar="FILE.json", help="summary statistics as JSON")
+    o.add_argument("--plot", metavar="FILE.png", help="histograms of settling time, peak, energy")
+    o.add_argument("--worst", type=_positive_int("--worst"), default=5, help="worst cases listed")
     return parser
 
 
@@ -237,7 +267,7 @@ def _plot_bytes(traj: Any, scenario: Any, title: str, fmt: str) -> bytes:
     return buf.getvalue()
 
 
-def cmd_simulate(args: argparse.Namespace) -> int:
+def _check_common(args: argparse.Namespace) -> None:
     from ._simulate import num_steps
 
     try:
@@ -246,27 +276,30 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         raise BadInput(str(e)) from None
     if not 0 < args.theta_max < math.pi / 2:
         raise BadInput(f"--theta-max must be in (0, π/2) rad, got {args.theta_max}")
-    if abs(args.theta0) >= math.pi / 2:
-        raise BadInput(f"--theta0 {args.theta0} rad is outside the controller's domain |θ| < π/2")
-    if abs(args.theta0) >= args.theta_max:
-        raise BadInput(
-            f"--theta0 {args.theta0} rad is beyond the divergence threshold "
-            f"--theta-max {args.theta_max} rad"
-        )
     if args.epsilon is not None and args.epsilon <= 0:
         raise BadInput(f"--epsilon must be > 0, got {args.epsilon}")
     if args.u_max is not None and args.u_max <= 0:
         raise BadInput(f"--u-max must be > 0, got {args.u_max}")
-    out = _check_output(args.out, "--out", (".csv",))
-    plot = _check_output(args.plot, "--plot", PLOT_FORMATS)
 
-    from ._gains_file import GainsFile, GainsFileError, atomic_write_bytes, load_gains_file
+
+def _load_spec(args: argparse.Namespace) -> Any:
+    from ._gains_file import GainsFile, GainsFileError, load_gains_file
 
     try:
-        spec = load_gains_file(args.gains) if args.gains else GainsFile()
+        return load_gains_file(args.gains) if args.gains else GainsFile()
     except GainsFileError as e:
         raise BadInput(str(e)) from None
 
+
+class _Setup(NamedTuple):
+    controller: Any
+    plant: Any
+    dtype: Any
+    label: str
+
+
+def _setup(args: argparse.Namespace, spec: Any) -> _Setup:
+    """Precision, compilation cache and the controller, with CLI options over the file's."""
     import jax
 
     if args.dtype == "float64":
@@ -277,10 +310,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
     from ._controller import BSMC
     from ._gains import Gains
-    from ._metrics import trajectory_metrics
     from ._regular_form import CartPoleRegularForm
-    from ._scenario import paper_scenario
-    from ._simulate import simulate
 
     dtype = jnp.dtype(args.dtype)
     variant = args.variant or spec.variant
@@ -298,8 +328,34 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         variant=variant,
         switching=switching_kind,
     )
+    label = f"BSMC ({variant}, {switching_kind}, ε = {epsilon:g}), {args.mode}, dt = {args.dt:g} s"
+    return _Setup(ctrl, plant, dtype, label)
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    _check_common(args)
+    if abs(args.theta0) >= math.pi / 2:
+        raise BadInput(f"--theta0 {args.theta0} rad is outside the controller's domain |θ| < π/2")
+    if abs(args.theta0) >= args.theta_max:
+        raise BadInput(
+            f"--theta0 {args.theta0} rad is beyond the divergence threshold "
+            f"--theta-max {args.theta_max} rad"
+        )
+    out = _check_output(args.out, "--out", (".csv",))
+    plot = _check_output(args.plot, "--plot", PLOT_FORMATS)
+    spec = _load_spec(args)
+    ctrl, plant, dtype, label = _setup(args, spec)
+
+    import jax
+    import jax.numpy as jnp
+
+    from ._gains_file import atomic_write_bytes
+    from ._metrics import trajectory_metrics
+    from ._scenario import paper_scenario
+    from ._simulate import simulate
+
     scenario = jax.tree.map(
-        arr,
+        lambda v: jnp.asarray(v, dtype=dtype),
         paper_scenario(args.theta0, args.p0, args.p_dot0, args.theta_dot0, args.disturbance),
     )
     t0 = time.perf_counter()
@@ -317,10 +373,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     jax.block_until_ready(m)
     elapsed = time.perf_counter() - t0
 
-    title = (
-        f"BSMC ({variant}, {switching_kind}, ε = {epsilon:g}), {args.mode}, "
-        f"dt = {args.dt:g} s, θ0 = {args.theta0:g} rad, disturbance: {args.disturbance}"
-    )
+    title = f"{label}, θ0 = {args.theta0:g} rad, disturbance: {args.disturbance}"
     if out is not None:
         atomic_write_bytes(out, _csv_bytes(traj, args.decimate))
     if plot is not None:
@@ -343,6 +396,209 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+class _Progress:
+    """A one-line progress bar on stderr, redrawn after each chunk."""
+
+    def __init__(self, total: int, steps: int) -> None:
+        self.total, self.steps = total, steps
+        self.t0 = time.perf_counter()
+        self.enabled = sys.stderr.isatty() or bool(os.environ.get("BSMC_PROGRESS"))
+
+    def __call__(self, done: int, total: int) -> None:
+        if not self.enabled:
+            return
+        el = time.perf_counter() - self.t0
+        bar = "#" * int(30 * done / total)
+        rate = done * self.steps / el if el > 0 else 0.0
+        end = "\n" if done == total else "\r"
+        print(
+            f"\r[{bar:<30}] {done}/{total} scenarios, {el:.1f} s, {rate:.3g} scenario-steps/s",
+            end=end,
+            file=sys.stderr,
+            flush=True,
+        )
+
+
+def _batch_csv_bytes(scenarios: Any, result: Any, n: int) -> bytes:
+    import numpy as np
+
+    from ._batch import metric_columns, scenario_columns
+
+    cols = {"id": np.arange(n)}
+    cols |= {k: v[:n] for k, v in scenario_columns(scenarios).items()}
+    cols |= {k: v[:n] for k, v in metric_columns(result.metrics).items()}
+    for k in ("diverged", "t_diverged", "singular", "min_abs_coeff", "max_abs_u_demand"):
+        cols[k] = np.asarray(getattr(result, k))[:n]
+    cols["success"] = np.asarray(result.success)[:n]
+    buf = io.StringIO()
+    buf.write(",".join(cols) + "\n")
+    data = [np.asarray(v, dtype=float) for v in cols.values()]
+    for i in range(n):
+        buf.write(",".join("nan" if v[i] != v[i] else f"{v[i]:.10g}" for v in data) + "\n")
+    return buf.getvalue().encode("utf-8")
+
+
+def _hist_plot_bytes(result: Any, summary: dict, title: str, fmt: str) -> bytes:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    m = result.metrics
+    panels = [
+        (
+            "settling time [s]",
+            [(m.pendulum.settling_time, "pendulum θ"), (m.cart.settling_time, "cart p")],
+        ),
+        ("transient peak |θ| [rad]", [(m.pendulum.peak_abs, "pendulum θ")]),
+        ("input energy [N²·s]", [(m.input.energy, "u")]),
+    ]
+    fig, axes = plt.subplots(1, 3, figsize=(13, 4), constrained_layout=True)
+    for ax, (label, series) in zip(axes, panels, strict=True):
+        for values, name in series:
+            v = np.asarray(values)
+            v = v[np.isfinite(v) & ~np.asarray(result.diverged)]
+            if not v.size:
+                continue
+            bins = 40
+            if "energy" in label and v.min() > 0 and v.max() > 100 * v.min():
+                bins = np.geomspace(v.min(), v.max(), 41)  # heavy tail: log-spaced bins
+                ax.set_xscale("log")
+            ax.hist(v, bins=bins, alpha=0.6, label=f"{name} ({v.size} finite)")
+        ax.set_xlabel(label)
+        ax.set_ylabel("scenarios")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.suptitle(
+        f"{title}: success {100 * summary['success_rate']:.1f} % of {summary['n']}, "
+        f"{summary['n_diverged']} diverged",
+        fontsize=10,
+    )
+    buf = io.BytesIO()
+    fig.savefig(buf, format=fmt, dpi=100)
+    plt.close(fig)
+    return buf.getvalue()
+
+
+def cmd_batch(args: argparse.Namespace) -> int:
+    _check_common(args)
+    out = _check_output(args.out, "--out", (".csv",))
+    summary_path = _check_output(args.summary, "--summary", (".json",))
+    plot = _check_output(args.plot, "--plot", PLOT_FORMATS)
+    spec = _load_spec(args)
+
+    from ._sampler import ScenarioRanges, load_ranges
+
+    try:
+        ranges = load_ranges(args.ranges) if args.ranges else ScenarioRanges()
+    except ValueError as e:
+        raise BadInput(str(e)) from None
+    if max(abs(v) for v in ranges.theta0) >= args.theta_max:
+        raise BadInput(
+            f"range 'theta0' {list(ranges.theta0)} reaches the divergence threshold "
+            f"--theta-max {args.theta_max} rad"
+        )
+    ctrl, plant, dtype, label = _setup(args, spec)
+
+    import json
+
+    import jax
+
+    from ._batch import simulate_batch, summarize
+    from ._gains_file import atomic_write_bytes
+    from ._sampler import sample_scenarios
+    from ._simulate import num_steps
+
+    steps = num_steps(args.T, args.dt)
+    scenarios = sample_scenarios(jax.random.key(args.seed), args.n, ranges, dtype=dtype)
+    t0 = time.perf_counter()
+    result = simulate_batch(
+        ctrl,
+        scenarios,
+        T=args.T,
+        dt=args.dt,
+        mode=args.mode,
+        plant=plant,
+        u_max=math.inf if args.u_max is None else args.u_max,
+        theta_max=args.theta_max,
+        chunk=args.chunk,
+        progress=_Progress(args.n, steps),
+    )
+    elapsed = time.perf_counter() - t0
+    summary = summarize(result, scenarios, worst=args.worst)
+    summary["throughput_scenario_steps_per_s"] = args.n * steps / elapsed
+    summary["wall_time_s"] = elapsed
+    summary["settings"] = {
+        "controller": label,
+        "n": args.n,
+        "seed": args.seed,
+        "T": args.T,
+        "dt": args.dt,
+        "mode": args.mode,
+        "dtype": args.dtype,
+        "chunk": args.chunk,
+        "gains": args.gains,
+        "ranges": ranges.to_json(),
+        "devices": [str(d) for d in jax.local_devices()],
+    }
+    if out is not None:
+        atomic_write_bytes(out, _batch_csv_bytes(scenarios, result, args.n))
+    if summary_path is not None:
+        text = json.dumps(summary, indent=2, allow_nan=False) + "\n"
+        atomic_write_bytes(summary_path, text.encode("utf-8"))
+    if plot is not None:
+        atomic_write_bytes(plot, _hist_plot_bytes(result, summary, label, plot.suffix[1:].lower()))
+
+    print(f"{label}, {args.n} scenarios (seed {args.seed}), T = {args.T:g} s, {args.dtype}")
+    print(
+        f"success {100 * summary['success_rate']:.1f} % ({summary['n_success']}/{args.n}), "
+        f"diverged {summary['n_diverged']}, singular {summary['n_singular']}"
+    )
+    ms = summary["metrics"]
+    print(f"{'metric (finite cases)':<34}{'mean':>10}{'median':>10}{'p95':>10}{'max':>10}")
+    for key, name in (
+        ("pendulum.settling_time", "settling time θ [s]"),
+        ("cart.settling_time", "settling time p [s]"),
+        ("pendulum.peak_abs", "transient peak |θ| [rad]"),
+        ("cart.peak_abs", "transient peak |p| [m]"),
+        ("pendulum_recovery_time", "recovery time θ [s]"),
+        ("cart_recovery_time", "recovery time p [s]"),
+        ("input.energy", "energy [N²·s]"),
+        ("input.max_abs_u", "max |u| [N]"),
+        ("input.total_variation", "total variation u [N]"),
+    ):
+        st = ms[key]
+        vals = [
+            _fmt(math.nan if st[k] is None else st[k]) for k in ("mean", "median", "p95", "max")
+        ]
+        print(f"{name:<34}" + "".join(f"{v:>10}" for v in vals))
+    print("worst scenarios (replay with bsmc simulate --p0 --p-dot0 --theta0 --theta-dot0):")
+    for w in summary["worst"]:
+        sc = w["scenario"]
+        status = (
+            f"diverged at {w['t_diverged']:.3g} s"
+            if w["diverged"]
+            else (
+                "not settled"
+                if w["settling_time"] is None
+                else f"settles {w['settling_time']:.3g} s"
+            )
+        )
+        print(
+            f"  id {w['id']}: {status}; θ0 {sc['theta0']:.3f} rad, θ̇0 {sc['theta_dot0']:.3f}, "
+            f"p0 {sc['p0']:.3f} m, A {sc['amplitude']:.3g} N, ω {sc['omega']:.3g} rad/s"
+        )
+    print(
+        f"throughput {summary['throughput_scenario_steps_per_s']:.3g} scenario-steps/s "
+        f"({args.n} × {steps} steps in {elapsed:.2f} s, compile included)"
+    )
+    for path in (out, summary_path, plot):
+        if path is not None:
+            print(f"wrote {path}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     try:
@@ -350,7 +606,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.command is None:
             parser.print_help()
             return EXIT_BAD_INPUT
-        return {"simulate": cmd_simulate}[args.command](args)
+        return {"simulate": cmd_simulate, "batch": cmd_batch}[args.command](args)
     except BadInput as e:
         print(f"bsmc: error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
