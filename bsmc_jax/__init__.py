@@ -10,6 +10,7 @@ import importlib.metadata
 from ._batch import BatchResult as BatchResult
 from ._batch import metric_columns as metric_columns
 from ._batch import scenario_columns as scenario_columns
+from ._batch import scenario_from_columns as scenario_from_columns
 from ._batch import simulate_batch as simulate_batch
 from ._batch import summarize as summarize
 from ._controller import BSMC as BSMC

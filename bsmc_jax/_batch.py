@@ -221,20 +221,50 @@ def metric_columns(metrics: TrajectoryMetrics) -> dict[str, np.ndarray]:
     return cols
 
 
+_X0_NAMES = ("p0", "p_dot0", "theta0", "theta_dot0")
+
+
 def scenario_columns(scenarios: Scenario) -> dict[str, np.ndarray]:
     """Flatten a batch of scenarios into named columns (vector fields get ``[i]`` suffixes)."""
     cols = {}
     for f in dataclasses.fields(scenarios):
-        if f.name == "key":
-            continue
         a = np.asarray(getattr(scenarios, f.name))
         if a.ndim == 1:
             cols[f.name] = a
         else:
-            names = ("p0", "p_dot0", "theta0", "theta_dot0") if f.name == "x0" else None
+            names = _X0_NAMES if f.name == "x0" else None
             for i in range(a.shape[1]):
                 cols[names[i] if names else f"{f.name}[{i}]"] = a[:, i]
     return cols
+
+
+def scenario_from_columns(row: dict[str, float]) -> Scenario:
+    """Inverse of :func:`scenario_columns` for one row (e.g. read back from ``bsmc batch``'s
+    CSV), so that any scenario of a batch can be replayed on its own.
+
+    Raises:
+        ValueError: naming the first missing column.
+    """
+    values = {}
+    for f in dataclasses.fields(Scenario):
+        template = np.asarray(getattr(Scenario(), f.name))
+        if template.ndim == 0:
+            names = [f.name]
+        else:
+            names = (
+                list(_X0_NAMES)
+                if f.name == "x0"
+                else [f"{f.name}[{i}]" for i in range(template.shape[0])]
+            )
+        missing = [k for k in names if k not in row]
+        if missing:
+            raise ValueError(f"missing scenario column '{missing[0]}'")
+        v = np.array([row[k] for k in names], dtype=np.float64)
+        if f.name == "key":
+            values[f.name] = v.astype(np.uint32)
+        else:
+            values[f.name] = v[0] if template.ndim == 0 else v
+    return Scenario(**values)
 
 
 def _stats(v: np.ndarray) -> dict[str, float | int | None]:
@@ -273,6 +303,7 @@ def summarize(result: BatchResult, scenarios: Scenario, worst: int = 5) -> dict[
     def clean(v: float) -> float | None:
         return float(v) if np.isfinite(v) else None
 
+    scen_cols = {k: v for k, v in scen_cols.items() if not k.startswith("key")}
     worst_cases = [
         {
             "id": int(i),

@@ -99,18 +99,22 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_controller_options(sim)
     s = sim.add_argument_group("scenario")
-    s.add_argument("--p0", type=_finite("--p0"), default=0.0, help="cart position [m] (0)")
-    s.add_argument("--p-dot0", type=_finite("--p-dot0"), default=0.0, help="cart speed [m/s] (0)")
-    s.add_argument("--theta0", type=_finite("--theta0"), default=0.5, help="rod angle [rad] (0.5)")
-    s.add_argument(
-        "--theta-dot0", type=_finite("--theta-dot0"), default=0.0, help="rod rate [rad/s] (0)"
-    )
+    s.add_argument("--p0", type=_finite("--p0"), help="cart position [m] (0)")
+    s.add_argument("--p-dot0", type=_finite("--p-dot0"), help="cart speed [m/s] (0)")
+    s.add_argument("--theta0", type=_finite("--theta0"), help="rod angle [rad] (0.5)")
+    s.add_argument("--theta-dot0", type=_finite("--theta-dot0"), help="rod rate [rad/s] (0)")
     s.add_argument(
         "--disturbance",
         choices=DISTURBANCE_PRESETS,
-        default="paper",
         help="paper: 0.3 cos(t) N on [20, 30] s; none (default: paper)",
     )
+    s.add_argument(
+        "--replay",
+        metavar="METRICS.csv",
+        help="take the whole scenario (state, disturbances, plant errors) from a row of "
+        "bsmc batch --out; with --id",
+    )
+    s.add_argument("--id", type=int, help="scenario id to replay")
     _add_numerics_options(sim)
     o = sim.add_argument_group("output")
     o.add_argument("--out", metavar="FILE.csv", help="write the trajectory as CSV")
@@ -332,9 +336,46 @@ def _setup(args: argparse.Namespace, spec: Any) -> _Setup:
     return _Setup(ctrl, plant, dtype, label)
 
 
+_SCENARIO_DEFAULTS = {"p0": 0.0, "p_dot0": 0.0, "theta0": 0.5, "theta_dot0": 0.0}
+
+
+def _replay_row(path: str, scenario_id: int) -> dict[str, float]:
+    import csv
+
+    try:
+        with open(path, newline="", encoding="utf-8") as f:
+            reader = csv.DictReader(f)
+            if "id" not in (reader.fieldnames or []):
+                raise BadInput(f"--replay {path}: no 'id' column (not a bsmc batch CSV)")
+            for row in reader:
+                if row["id"].strip() == str(scenario_id):
+                    return {k: float(v) for k, v in row.items() if k is not None}
+    except (OSError, UnicodeDecodeError) as e:
+        reason = e.strerror if isinstance(e, OSError) and e.strerror else type(e).__name__
+        raise BadInput(f"--replay {path}: cannot read ({reason})") from None
+    except ValueError as e:
+        raise BadInput(f"--replay {path}: malformed row ({e})") from None
+    raise BadInput(f"--replay {path}: no scenario with id {scenario_id}")
+
+
 def cmd_simulate(args: argparse.Namespace) -> int:
     _check_common(args)
-    if abs(args.theta0) >= math.pi / 2:
+    replay = None
+    if args.replay is not None or args.id is not None:
+        if args.replay is None or args.id is None:
+            raise BadInput("--replay and --id go together")
+        given = [k for k in (*_SCENARIO_DEFAULTS, "disturbance") if getattr(args, k) is not None]
+        if given:
+            raise BadInput(f"--replay sets the whole scenario; drop --{given[0].replace('_', '-')}")
+        replay = _replay_row(args.replay, args.id)
+        args.theta0, args.p0 = replay.get("theta0", math.nan), replay.get("p0", math.nan)
+        args.disturbance = f"replay of {args.replay} id {args.id}"
+    for k, v in _SCENARIO_DEFAULTS.items():
+        if getattr(args, k) is None:
+            setattr(args, k, v)
+    if args.disturbance is None:
+        args.disturbance = "paper"
+    if not math.isfinite(args.theta0) or abs(args.theta0) >= math.pi / 2:
         raise BadInput(f"--theta0 {args.theta0} rad is outside the controller's domain |θ| < π/2")
     if abs(args.theta0) >= args.theta_max:
         raise BadInput(
@@ -348,15 +389,27 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
     import jax
     import jax.numpy as jnp
+    import numpy as np
 
     from ._gains_file import atomic_write_bytes
     from ._metrics import trajectory_metrics
     from ._scenario import paper_scenario
     from ._simulate import simulate
 
+    if replay is not None:
+        from ._batch import scenario_from_columns
+
+        try:
+            scenario = scenario_from_columns(replay)
+        except ValueError as e:
+            raise BadInput(f"--replay {args.replay}: {e}") from None
+    else:
+        scenario = paper_scenario(
+            args.theta0, args.p0, args.p_dot0, args.theta_dot0, args.disturbance
+        )
     scenario = jax.tree.map(
-        lambda v: jnp.asarray(v, dtype=dtype),
-        paper_scenario(args.theta0, args.p0, args.p_dot0, args.theta_dot0, args.disturbance),
+        lambda v: v if v.dtype == np.uint32 else jnp.asarray(v, dtype=dtype),
+        jax.tree.map(np.asarray, scenario),
     )
     t0 = time.perf_counter()
     traj = simulate(
@@ -381,7 +434,11 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
     print(title)
     print(f"T = {args.T:g} s, {args.dtype}, simulated in {elapsed:.2f} s (compile included)")
-    print(metrics_table(m, args.disturbance != "none"))
+    print(
+        metrics_table(
+            m, bool(np.isfinite(np.asarray(scenario.t_on))) and args.T > float(scenario.t_on)
+        )
+    )
     if bool(traj.diverged):
         print(f"DIVERGED at t = {float(traj.t_diverged):.4g} s (state frozen from then on)")
     if bool(traj.singular):
@@ -573,7 +630,8 @@ def cmd_batch(args: argparse.Namespace) -> int:
             _fmt(math.nan if st[k] is None else st[k]) for k in ("mean", "median", "p95", "max")
         ]
         print(f"{name:<34}" + "".join(f"{v:>10}" for v in vals))
-    print("worst scenarios (replay with bsmc simulate --p0 --p-dot0 --theta0 --theta-dot0):")
+    hint = f"bsmc simulate --replay {out} --id ID" if out else "--out FILE.csv, then --replay"
+    print(f"worst scenarios (replay one with {hint}):")
     for w in summary["worst"]:
         sc = w["scenario"]
         status = (

@@ -111,6 +111,9 @@ BAD = [
     (["--decimate", "0"], "decimate"),
     (["--u-max", "-3"], "u-max"),
     (["--frobnicate"], "unrecognized"),
+    (["--replay", "missing.csv", "--id", "1"], "cannot read"),
+    (["--replay", "bad.json", "--id", "1"], "no 'id' column"),
+    (["--id", "3"], "--replay and --id go together"),
 ]
 
 
@@ -153,3 +156,118 @@ def test_bad_input_exits_2_with_one_line(bad_results, tmp, i):
     assert lines[0].startswith("bsmc: error:") and BAD[i][1] in lines[0], lines[0]
     assert rc == 2
     assert not (tmp / out_file).exists()
+
+
+@pytest.fixture(scope="module")
+def batch_run(tmp):
+    return _run(
+        [
+            "batch",
+            "--n",
+            "12",
+            "--T",
+            "6",
+            "--dt",
+            "0.02",
+            "--chunk",
+            "5",
+            "--out",
+            "m.csv",
+            "--summary",
+            "s.json",
+            "--plot",
+            "h.png",
+            "--seed",
+            "3",
+        ],
+        tmp,
+    )
+
+
+def test_batch_writes_rows_summary_and_histograms(batch_run, tmp):
+    assert batch_run.returncode == 0, batch_run.stderr
+    import csv
+
+    rows = list(csv.DictReader((tmp / "m.csv").open()))
+    assert len(rows) == 12 and rows[0]["id"] == "0"
+    for col in (
+        "theta0",
+        "amplitude",
+        "M_scale",
+        "pendulum.settling_time",
+        "input.energy",
+        "diverged",
+        "success",
+    ):
+        assert col in rows[0]
+    summary = json.loads((tmp / "s.json").read_text())
+    assert summary["n"] == 12 and 0.0 <= summary["success_rate"] <= 1.0
+    n_success = sum(float(r["success"]) == 1.0 for r in rows)
+    assert summary["n_success"] == n_success
+    assert (tmp / "h.png").read_bytes()[:4] == b"\x89PNG"
+    assert "scenario-steps/s" in batch_run.stdout
+
+
+def test_replay_reproduces_a_batch_row(batch_run, tmp):
+    import csv
+
+    rows = list(csv.DictReader((tmp / "m.csv").open()))
+    row = rows[7]
+    out = _run(["simulate", "--replay", "m.csv", "--id", "7", "--T", "6", "--dt", "0.02"], tmp)
+    assert out.returncode == 0, out.stderr
+    line = next(r for r in out.stdout.splitlines() if r.startswith("Peak overshoot"))
+    printed = [float(v) for v in line.split()[-2:]]
+    np.testing.assert_allclose(
+        printed, [float(row["pendulum.overshoot"]), float(row["cart.overshoot"])], rtol=1e-3
+    )
+
+
+BAD_BATCH = [
+    (["--n", "0"], "--n"),
+    (["--n", "-5"], "--n"),
+    (["--chunk", "0"], "--chunk"),
+    (["--ranges", "r_minmax.json"], "low 0.5 > high 0.1"),
+    (["--ranges", "r_noise.json"], "noise_theta"),
+    (["--ranges", "r_pi.json"], "π/2"),
+    (["--ranges", "r_key.json"], "unknown range 'theta_zero'"),
+    (["--ranges", "nope.json"], "cannot read"),
+    (["--summary", "s.txt"], ".json"),
+    (["--dt", "0"], "dt must be > 0"),
+]
+
+
+def test_bad_batch_input_exits_2(tmp):
+    (tmp / "r_minmax.json").write_text(json.dumps({"theta0": [0.5, 0.1]}))
+    (tmp / "r_noise.json").write_text(json.dumps({"noise_theta": [-0.01, 0.0]}))
+    (tmp / "r_pi.json").write_text(json.dumps({"theta0": [-1.6, 0.0]}))
+    (tmp / "r_key.json").write_text(json.dumps({"theta_zero": [0, 0.1]}))
+    procs = [
+        subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "bsmc_jax",
+                "batch",
+                "--T",
+                "2",
+                "--dt",
+                "0.02",
+                *args,
+                "--out",
+                f"bad{i}.csv",
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=_env(tmp),
+            cwd=tmp,
+        )
+        for i, (args, _) in enumerate(BAD_BATCH)
+    ]
+    for i, p in enumerate(procs):
+        _, err = p.communicate(timeout=300)
+        lines = [ln for ln in err.splitlines() if ln.strip()]
+        assert p.returncode == 2, (BAD_BATCH[i], err)
+        assert len(lines) == 1 and "Traceback" not in err, err
+        assert BAD_BATCH[i][1] in lines[0], lines[0]
+        assert not (tmp / f"bad{i}.csv").exists()
