@@ -8,6 +8,7 @@ plant → regular form → control law → simulator → metrics → gains file.
 import importlib.metadata
 
 from ._batch import BatchResult as BatchResult
+from ._batch import batch_result_from_chunks as batch_result_from_chunks
 from ._batch import metric_columns as metric_columns
 from ._batch import scenario_columns as scenario_columns
 from ._batch import scenario_from_columns as scenario_from_columns

@@ -111,6 +111,7 @@ def simulate_batch(
     record: Sequence[int] | None = None,
     decimate: int = 10,
     progress: Callable[[int, int], None] | None = None,
+    sink: list | None = None,
 ) -> BatchResult:
     """Simulate a batch of scenarios and return every scenario's SPEC §6 metrics.
 
@@ -134,6 +135,8 @@ def simulate_batch(
         record: indices of scenarios whose (decimated) trajectories are also returned.
         decimate: keep every ``decimate``-th sample of recorded trajectories.
         progress: called as ``progress(done, total)`` after each chunk.
+        sink: a list that receives each finished chunk's results as they come, so a caller
+            interrupted mid-batch keeps what was done (see :func:`batch_result_from_chunks`).
 
     Returns:
         :class:`BatchResult` with NumPy arrays.
@@ -165,7 +168,7 @@ def simulate_batch(
     chunk = n_dev * math.ceil(chunk / n_dev)
     sharding = NamedSharding(Mesh(np.array(devices), ("batch",)), PartitionSpec("batch"))
 
-    parts = []
+    parts = [] if sink is None else sink
     for start in range(0, B, chunk):
         idx = np.minimum(np.arange(start, start + chunk), B - 1)
         sc = jax.device_put(_take(scenarios, idx), sharding)
@@ -177,7 +180,7 @@ def simulate_batch(
         parts.append(jax.tree.map(lambda a, keep=keep: a[:keep], out))
         if progress is not None:
             progress(start + keep, B)
-    res = jax.tree.map(lambda *a: np.concatenate(a), *parts)
+    result = batch_result_from_chunks(parts)
 
     trajectories = None
     if record is not None and len(record) > 0:
@@ -196,6 +199,13 @@ def simulate_batch(
             )
         )
         trajectories = _to_host(sim(subset))
+    return result._replace(trajectories=trajectories, trajectory_ids=ids)
+
+
+def batch_result_from_chunks(parts: list) -> BatchResult:
+    """Join the per-chunk results collected in ``simulate_batch``'s ``sink`` (the first
+    ``sum(len)`` scenarios, in order)."""
+    res = jax.tree.map(lambda *a: np.concatenate(a), *parts)
     return BatchResult(
         metrics=res.metrics,
         diverged=res.diverged,
@@ -204,8 +214,6 @@ def simulate_batch(
         min_abs_coeff=res.min_abs_coeff,
         max_abs_u_demand=res.max_abs_u_demand,
         recovery_window=res.recovery_window,
-        trajectories=trajectories,
-        trajectory_ids=ids,
     )
 
 

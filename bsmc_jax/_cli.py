@@ -562,7 +562,7 @@ def cmd_batch(args: argparse.Namespace) -> int:
 
     import jax
 
-    from ._batch import simulate_batch, summarize
+    from ._batch import batch_result_from_chunks, simulate_batch, summarize
     from ._gains_file import atomic_write_bytes
     from ._sampler import sample_scenarios
     from ._simulate import num_steps
@@ -570,21 +570,36 @@ def cmd_batch(args: argparse.Namespace) -> int:
     steps = num_steps(args.T, args.dt)
     scenarios = sample_scenarios(jax.random.key(args.seed), args.n, ranges, dtype=dtype)
     t0 = time.perf_counter()
-    result = simulate_batch(
-        ctrl,
-        scenarios,
-        T=args.T,
-        dt=args.dt,
-        mode=args.mode,
-        plant=plant,
-        u_max=math.inf if args.u_max is None else args.u_max,
-        theta_max=args.theta_max,
-        chunk=args.chunk,
-        progress=_Progress(args.n, steps),
-    )
+    finished: list = []
+    interrupted = False
+    try:
+        result = simulate_batch(
+            ctrl,
+            scenarios,
+            T=args.T,
+            dt=args.dt,
+            mode=args.mode,
+            plant=plant,
+            u_max=math.inf if args.u_max is None else args.u_max,
+            theta_max=args.theta_max,
+            chunk=args.chunk,
+            progress=_Progress(args.n, steps),
+            sink=finished,
+        )
+    except KeyboardInterrupt:
+        if not finished:
+            raise
+        # Keep every finished chunk: write the scenarios done so far, marked as partial.
+        interrupted = True
+        result = batch_result_from_chunks(finished)
+        done = int(result.diverged.shape[0])
+        scenarios = jax.tree.map(lambda a: a[:done], scenarios)
+        print(f"\nbsmc: interrupted after {done} of {args.n} scenarios", file=sys.stderr)
     elapsed = time.perf_counter() - t0
+    n_done = int(result.diverged.shape[0])
     summary = summarize(result, scenarios, worst=args.worst)
-    summary["throughput_scenario_steps_per_s"] = args.n * steps / elapsed
+    summary["interrupted"] = interrupted
+    summary["throughput_scenario_steps_per_s"] = n_done * steps / elapsed
     summary["wall_time_s"] = elapsed
     summary["settings"] = {
         "controller": label,
@@ -600,14 +615,14 @@ def cmd_batch(args: argparse.Namespace) -> int:
         "devices": [str(d) for d in jax.local_devices()],
     }
     if out is not None:
-        atomic_write_bytes(out, _batch_csv_bytes(scenarios, result, args.n))
+        atomic_write_bytes(out, _batch_csv_bytes(scenarios, result, n_done))
     if summary_path is not None:
         text = json.dumps(summary, indent=2, allow_nan=False) + "\n"
         atomic_write_bytes(summary_path, text.encode("utf-8"))
     if plot is not None:
         atomic_write_bytes(plot, _hist_plot_bytes(result, summary, label, plot.suffix[1:].lower()))
 
-    print(f"{label}, {args.n} scenarios (seed {args.seed}), T = {args.T:g} s, {args.dtype}")
+    print(f"{label}, {n_done} scenarios (seed {args.seed}), T = {args.T:g} s, {args.dtype}")
     print(
         f"success {100 * summary['success_rate']:.1f} % ({summary['n_success']}/{args.n}), "
         f"diverged {summary['n_diverged']}, singular {summary['n_singular']}"
@@ -649,12 +664,12 @@ def cmd_batch(args: argparse.Namespace) -> int:
         )
     print(
         f"throughput {summary['throughput_scenario_steps_per_s']:.3g} scenario-steps/s "
-        f"({args.n} × {steps} steps in {elapsed:.2f} s, compile included)"
+        f"({n_done} × {steps} steps in {elapsed:.2f} s, compile included)"
     )
     for path in (out, summary_path, plot):
         if path is not None:
             print(f"wrote {path}")
-    return 0
+    return 130 if interrupted else 0
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -166,22 +166,27 @@ def run_baselines(B: int, T: float, dt: float, subset: int, ivp_subset: int) -> 
 
     dfx = jax.jit(jax.vmap(dfx_one)).lower(no_delta).compile()
     t_dfx = _timed(lambda: jax.block_until_ready(dfx(no_delta)), 1)
-    ours_final = jax.jit(
-        jax.vmap(
-            lambda s: _simulate(
-                ctrl, s, plant, limits, n=n, dt=dt, mode="continuous", k=n, features=feats
-            ).x[-1]
-        )
-    )
+
+    def ours_final_one(s):
+        tr = _simulate(ctrl, s, plant, limits, n=n, dt=dt, mode="continuous", k=n, features=feats)
+        return tr.x[-1], tr.diverged
+
+    ours_final = jax.jit(jax.vmap(ours_final_one))
     ours_final = ours_final.lower(no_delta).compile()
     t_final = _timed(lambda: jax.block_until_ready(ours_final(no_delta)), 1)
     out["diffrax_continuous_s"] = t_dfx
     out["ours_continuous_final_state_s"] = t_final
     out["ratio_diffrax_vs_ours_final_state"] = t_dfx / t_final
     out["ratio_diffrax_vs_ours_streaming"] = t_dfx / out["continuous_batch_s"]
+    # Compare final states where our run did not diverge (ours freezes a diverged state;
+    # diffrax integrates on).
     xs_dfx = np.asarray(dfx(no_delta))
-    xs_ours = np.asarray(ours_final(no_delta))
-    out["max_state_difference_diffrax_vs_ours"] = float(np.nanmax(np.abs(xs_dfx - xs_ours)))
+    xs_ours, diverged = (np.asarray(a) for a in ours_final(no_delta))
+    live = ~diverged
+    out["n_diverged"] = int(diverged.sum())
+    out["max_state_difference_diffrax_vs_ours"] = (
+        float(np.max(np.abs(xs_dfx[live] - xs_ours[live]))) if live.any() else float("nan")
+    )
 
     # (b) solve_ivp per scenario, continuous law, best of RK45 and LSODA at rtol = 1e-6.
     law = jax.jit(lambda x, t: ctrl(x, t).u)
@@ -219,6 +224,7 @@ def main() -> None:
     ap.add_argument("--ivp-subset", type=int, default=3, help="scenarios for solve_ivp")
     ap.add_argument("--baseline-B", type=int, default=1000, help="batch for the comparisons")
     ap.add_argument("--json", help="also write all figures to this JSON file")
+    ap.add_argument("--only-baselines", action="store_true", help="skip the B × mode × dtype table")
     ap.add_argument("--_one", help=argparse.SUPPRESS)
     args = ap.parse_args()
 
@@ -250,7 +256,7 @@ def main() -> None:
         f"{'B':>6} {'mode':<11}{'dtype':<8}{'compile s':>10}{'run s':>9}"
         f"{'scen-steps/s':>14}{'peak MiB':>10}"
     )
-    for B in args.B:
+    for B in [] if args.only_baselines else args.B:
         for mode in ("sampled", "continuous"):
             for dtype in ("float32", "float64"):
                 r = sub(
@@ -292,7 +298,8 @@ def main() -> None:
         f"ours, final state only {base['ours_continuous_final_state_s']:.2f} s -> "
         f"{base['ratio_diffrax_vs_ours_final_state']:.2f}x; ours with streaming metrics "
         f"{base['continuous_batch_s']:.2f} s -> {base['ratio_diffrax_vs_ours_streaming']:.2f}x"
-        f" (max state difference {base['max_state_difference_diffrax_vs_ours']:.2g})"
+        f" (max final-state difference {base['max_state_difference_diffrax_vs_ours']:.2g} over"
+        f" the {base['B'] - base['n_diverged']} non-diverged scenarios)"
     )
     ivp = base["solve_ivp_s_per_scenario"]
     print(

@@ -271,3 +271,49 @@ def test_bad_batch_input_exits_2(tmp):
         assert len(lines) == 1 and "Traceback" not in err, err
         assert BAD_BATCH[i][1] in lines[0], lines[0]
         assert not (tmp / f"bad{i}.csv").exists()
+
+
+def test_interrupted_batch_keeps_finished_chunks(tmp):
+    """Ctrl-C after the first chunk: the finished scenarios are written (atomically), the
+    summary says the run was interrupted, and the exit status is 130."""
+    import signal
+
+    env = dict(_env(tmp), BSMC_PROGRESS="1")
+    p = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "bsmc_jax",
+            "batch",
+            "--n",
+            "40",
+            "--chunk",
+            "5",
+            "--T",
+            "40",
+            "--dt",
+            "0.002",
+            "--out",
+            "part.csv",
+            "--summary",
+            "part.json",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        env=env,
+        cwd=tmp,
+    )
+    seen = b""
+    while b" 5/40" not in seen:
+        ch = p.stderr.read(1)
+        assert ch, "batch ended before its first chunk was reported"
+        seen += ch
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=300)
+    if p.returncode == 0:
+        pytest.skip("every chunk finished before the interrupt arrived")
+    assert p.returncode == 130, err
+    rows = (tmp / "part.csv").read_text().splitlines()[1:]
+    summary = json.loads((tmp / "part.json").read_text())
+    assert summary["interrupted"] is True
+    assert 5 <= len(rows) < 40 and len(rows) % 5 == 0 and summary["n"] == len(rows)
