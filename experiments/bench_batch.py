@@ -184,9 +184,12 @@ def run_baselines(B: int, T: float, dt: float, subset: int, ivp_subset: int) -> 
     xs_ours, diverged = (np.asarray(a) for a in ours_final(no_delta))
     live = ~diverged
     out["n_diverged"] = int(diverged.sum())
-    out["max_state_difference_diffrax_vs_ours"] = (
-        float(np.max(np.abs(xs_dfx[live] - xs_ours[live]))) if live.any() else float("nan")
+    diff = np.max(np.abs(xs_dfx[live] - xs_ours[live]), axis=1)
+    out["max_state_difference_diffrax_vs_ours"] = float(diff.max()) if live.any() else np.nan
+    out["median_state_difference_diffrax_vs_ours"] = (
+        float(np.median(diff)) if live.any() else np.nan
     )
+    out["n_state_difference_above_1e-6"] = int((diff > 1e-6).sum())
 
     # (b) solve_ivp per scenario, continuous law, best of RK45 and LSODA at rtol = 1e-6.
     law = jax.jit(lambda x, t: ctrl(x, t).u)
@@ -298,8 +301,10 @@ def main() -> None:
         f"ours, final state only {base['ours_continuous_final_state_s']:.2f} s -> "
         f"{base['ratio_diffrax_vs_ours_final_state']:.2f}x; ours with streaming metrics "
         f"{base['continuous_batch_s']:.2f} s -> {base['ratio_diffrax_vs_ours_streaming']:.2f}x"
-        f" (max final-state difference {base['max_state_difference_diffrax_vs_ours']:.2g} over"
-        f" the {base['B'] - base['n_diverged']} non-diverged scenarios)"
+        f" (final-state difference over the {base['B'] - base['n_diverged']} non-diverged"
+        f" scenarios: median {base['median_state_difference_diffrax_vs_ours']:.2g}, max"
+        f" {base['max_state_difference_diffrax_vs_ours']:.2g},"
+        f" {base['n_state_difference_above_1e-6']} above 1e-6)"
     )
     ivp = base["solve_ivp_s_per_scenario"]
     print(
