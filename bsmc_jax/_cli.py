@@ -179,11 +179,11 @@ def _enable_compilation_cache() -> None:
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
-def _fmt(v: Any, unit: str = "") -> str:
+def _fmt(v: Any) -> str:
     v = float(v)
     if math.isnan(v):
         return "—"
-    return f"{v:.4g}{unit}"
+    return f"{v:.4g}"
 
 
 def metrics_table(m: Any, disturbed: bool) -> str:
