@@ -24,10 +24,10 @@ from ._gains import Gains as Gains
 from ._gains import validate_gains as validate_gains
 from ._gains_file import GainsFile as GainsFile
 from ._gains_file import GainsFileError as GainsFileError
-from ._gains_file import atomic_write_bytes as atomic_write_bytes
 from ._gains_file import load_gains_file as load_gains_file
 from ._gains_file import parse_gains_json as parse_gains_json
 from ._gains_file import save_gains_file as save_gains_file
+from ._io import atomic_write_bytes as atomic_write_bytes
 from ._metrics import InputMetrics as InputMetrics
 from ._metrics import SignalMetrics as SignalMetrics
 from ._metrics import TrajectoryMetrics as TrajectoryMetrics

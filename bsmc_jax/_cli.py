@@ -295,6 +295,17 @@ def _load_spec(args: argparse.Namespace) -> Any:
         raise BadInput(str(e)) from None
 
 
+def _run_options(args: argparse.Namespace) -> dict[str, Any]:
+    """The simulation settings shared by ``simulate`` and ``batch``."""
+    return dict(
+        T=args.T,
+        dt=args.dt,
+        mode=args.mode,
+        u_max=math.inf if args.u_max is None else args.u_max,
+        theta_max=args.theta_max,
+    )
+
+
 class _Setup(NamedTuple):
     controller: Any
     plant: Any
@@ -391,7 +402,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     import jax.numpy as jnp
     import numpy as np
 
-    from ._gains_file import atomic_write_bytes
+    from ._io import atomic_write_bytes
     from ._metrics import trajectory_metrics
     from ._scenario import paper_scenario
     from ._simulate import simulate
@@ -412,16 +423,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         jax.tree.map(np.asarray, scenario),
     )
     t0 = time.perf_counter()
-    traj = simulate(
-        ctrl,
-        scenario,
-        T=args.T,
-        dt=args.dt,
-        mode=args.mode,
-        plant=plant,
-        u_max=math.inf if args.u_max is None else args.u_max,
-        theta_max=args.theta_max,
-    )
+    traj = simulate(ctrl, scenario, **_run_options(args), plant=plant)
     m = jax.jit(trajectory_metrics)(traj, scenario)
     jax.block_until_ready(m)
     elapsed = time.perf_counter() - t0
@@ -563,7 +565,7 @@ def cmd_batch(args: argparse.Namespace) -> int:
     import jax
 
     from ._batch import batch_result_from_chunks, simulate_batch, summarize
-    from ._gains_file import atomic_write_bytes
+    from ._io import atomic_write_bytes
     from ._sampler import sample_scenarios
     from ._simulate import num_steps
 
@@ -576,12 +578,8 @@ def cmd_batch(args: argparse.Namespace) -> int:
         result = simulate_batch(
             ctrl,
             scenarios,
-            T=args.T,
-            dt=args.dt,
-            mode=args.mode,
+            **_run_options(args),
             plant=plant,
-            u_max=math.inf if args.u_max is None else args.u_max,
-            theta_max=args.theta_max,
             chunk=args.chunk,
             progress=_Progress(args.n, steps),
             sink=finished,

@@ -121,8 +121,8 @@ def bsmc_control(ctrl: BSMC, x: ArrayLike, t: ArrayLike) -> ControlOutput:
     explicit time derivative through ``yd``. ``d/dt(s4)`` is affine in ``U``; one
     ``jax.linearize`` of ``θ2*`` gives both its drift part and its ``U`` coefficient, and ``U``
     is solved exactly. In the ``"paper"`` variant the ``z2`` inside ``Γ̂1`` is a separate
-    argument held at its current value while differentiating (never ``stop_gradient``, which
-    would also cut the gains' gradients through the state).
+    argument held at its current value while differentiating (never a gradient-stopping
+    primitive, which would also cut the gains' gradients through the state).
 
     Args:
         ctrl: the controller.

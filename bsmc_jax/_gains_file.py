@@ -6,14 +6,13 @@ import dataclasses
 import json
 import math
 import os
-import tempfile
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from ._controller import SWITCHING_KINDS, VARIANTS
 from ._gains import Gains, validate_gains
+from ._io import atomic_write_bytes, read_json
 from ._plant import CartPoleParams
 
 SCHEMA = "bsmc-gains/1"
@@ -168,10 +167,6 @@ def parse_gains_json(doc: Any, source: str = "gains file") -> GainsFile:
     )
 
 
-def _reject_constant(name: str) -> None:
-    raise ValueError(f"non-finite number {name}")
-
-
 def load_gains_file(path: str | os.PathLike) -> GainsFile:
     """Read and validate a gains file (SPEC §8).
 
@@ -180,35 +175,7 @@ def load_gains_file(path: str | os.PathLike) -> GainsFile:
             one line naming the file and the field.
     """
     source = f"gains file {os.fspath(path)}"
-    try:
-        text = Path(path).read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as e:
-        reason = e.strerror if isinstance(e, OSError) and e.strerror else type(e).__name__
-        raise GainsFileError(f"{source}: cannot read ({reason})") from None
-    try:
-        doc = json.loads(text, parse_constant=_reject_constant)
-    except ValueError as e:
-        raise GainsFileError(f"{source}: invalid JSON ({e})") from None
-    return parse_gains_json(doc, source)
-
-
-def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temporary file in the same folder and a rename,
-    so an interrupted write never leaves a partial file."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent or ".")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+    return parse_gains_json(read_json(path, source, GainsFileError), source)
 
 
 def save_gains_file(path: str | os.PathLike, contents: GainsFile) -> None:

@@ -3,15 +3,14 @@
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import os
-from pathlib import Path
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 
+from ._io import read_json
 from ._scenario import N_DELTA_TERMS, Scenario
 
 Range = tuple[float, float]
@@ -122,16 +121,7 @@ def parse_ranges(doc: Any, source: str = "ranges") -> ScenarioRanges:
 def load_ranges(path: str | os.PathLike) -> ScenarioRanges:
     """Read ranges from a JSON file (see :func:`parse_ranges`)."""
     source = f"ranges file {os.fspath(path)}"
-    try:
-        text = Path(path).read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as e:
-        reason = e.strerror if isinstance(e, OSError) and e.strerror else type(e).__name__
-        raise ValueError(f"{source}: cannot read ({reason})") from None
-    try:
-        doc = json.loads(text, parse_constant=lambda c: float("nan"))
-    except ValueError as e:
-        raise ValueError(f"{source}: invalid JSON ({e})") from None
-    return parse_ranges(doc, source)
+    return parse_ranges(read_json(path, source, ValueError), source)
 
 
 def sample_scenarios(
