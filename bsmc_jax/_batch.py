@@ -206,15 +206,7 @@ def batch_result_from_chunks(parts: list) -> BatchResult:
     """Join the per-chunk results collected in ``simulate_batch``'s ``sink`` (the first
     ``sum(len)`` scenarios, in order)."""
     res = jax.tree.map(lambda *a: np.concatenate(a), *parts)
-    return BatchResult(
-        metrics=res.metrics,
-        diverged=res.diverged,
-        t_diverged=res.t_diverged,
-        singular=res.singular,
-        min_abs_coeff=res.min_abs_coeff,
-        max_abs_u_demand=res.max_abs_u_demand,
-        recovery_window=res.recovery_window,
-    )
+    return BatchResult(**res._asdict())
 
 
 def metric_columns(metrics: TrajectoryMetrics) -> dict[str, np.ndarray]:
