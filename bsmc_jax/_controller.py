@@ -53,6 +53,12 @@ class ControlOutput(NamedTuple):
     ok: Array
 
 
+def _unstack(v: Array) -> tuple[Array, Array, Array, Array]:
+    """A 4-vector as four scalars, so that XLA sees one value of each coordinate (and computes
+    each ``sin``/``cos`` of it once) instead of slices of many different stacked arrays."""
+    return v[0], v[1], v[2], v[3]
+
+
 def _zero_reference(t: Array) -> Array:
     return jnp.zeros_like(t)
 
@@ -144,7 +150,7 @@ def bsmc_control(ctrl: BSMC, x: ArrayLike, t: ArrayLike) -> ControlOutput:
 
     ok = system.in_domain(x)
     x = jnp.where(ok, x, jnp.zeros_like(x))
-    xi = system.to_regular(x)
+    xi = _unstack(system.to_regular(x))
 
     def sgn(s: Array) -> Array:
         return switching(ctrl.switching, s, eps)
@@ -153,7 +159,7 @@ def bsmc_control(ctrl: BSMC, x: ArrayLike, t: ArrayLike) -> ControlOutput:
         """Time derivative of ``fn(ξ, t)`` along the nominal drift (no U-dependence needed)."""
 
         def d(xi_: Array, t_: Array) -> Array:
-            return jax.jvp(fn, (xi_, t_), (system.drift(xi_), jnp.ones_like(t_)))[1]
+            return jax.jvp(fn, (xi_, t_), (_unstack(system.drift(xi_)), jnp.ones_like(t_)))[1]
 
         return d
 
@@ -170,7 +176,7 @@ def bsmc_control(ctrl: BSMC, x: ArrayLike, t: ArrayLike) -> ControlOutput:
         s1 = xi_[0] - yd(t_)
         s2 = xi_[1] - y2_star(xi_, t_)
         v = ddt(y2_star)(xi_, t_) - s1 - eta[1] * s2 - gamma[1] * sgn(s2)
-        Gamma1_hat = system.F11(xi_.at[3].set(z2_frozen))
+        Gamma1_hat = system.F11((*xi_[:3], z2_frozen))
         return system.F12_inv(v / Gamma1_hat)
 
     def theta2_star(xi_: Array, t_: Array) -> tuple[Array, Array]:
@@ -178,8 +184,8 @@ def bsmc_control(ctrl: BSMC, x: ArrayLike, t: ArrayLike) -> ControlOutput:
         return ddt(theta1_star)(xi_, t_) - eta[2] * s3 - gamma[2] * sgn(s3), s3
 
     theta2s, lin, s3 = jax.linearize(theta2_star, xi, t, has_aux=True)
-    dtheta2s_drift = lin(system.drift(xi), jnp.ones_like(t))
-    dtheta2s_dU = lin(system.input_direction(xi), jnp.zeros_like(t))
+    dtheta2s_drift = lin(_unstack(system.drift(xi)), jnp.ones_like(t))
+    dtheta2s_dU = lin(_unstack(system.input_direction(xi)), jnp.zeros_like(t))
 
     s1 = xi[0] - yd(t)
     s2 = xi[1] - y2_star(xi, t)

@@ -96,12 +96,13 @@ def cart_pole_dynamics(
     _, p_dot, theta, theta_dot = x[0], x[1], x[2], x[3]
     M, m, l, g = params.M, params.m, params.l, params.g
     s, c = jnp.sin(theta), jnp.cos(theta)
-    r = 4.0 / 3.0 * (M + m) - m * c * c
+    inv_r = 1.0 / (4.0 / 3.0 * (M + m) - m * c * c)  # 1/ρ(θ), one division shared
+    inv_l = 1.0 / l
     Q_p = force - params.b_c * p_dot
     Q_theta = -params.b_p * theta_dot
     U = Q_p + m * l * theta_dot**2 * s
-    p_ddot = (4.0 / 3.0 * U - m * g * s * c - c * Q_theta / l) / r
-    theta_ddot = ((M + m) * (g * s + Q_theta / (m * l)) - c * U) / (l * r) + delta4
+    p_ddot = (4.0 / 3.0 * U - m * g * s * c - c * Q_theta * inv_l) * inv_r
+    theta_ddot = ((M + m) * (g * s + Q_theta * inv_l / m) - c * U) * inv_l * inv_r + delta4
     p_ddot = p_ddot + delta2 - 4.0 * l * delta4 / (3.0 * c)
     return jnp.stack([p_dot, p_ddot, theta_dot, theta_ddot])
 

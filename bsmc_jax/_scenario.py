@@ -91,6 +91,33 @@ class Scenario:
             series(self.delta4_amp, self.delta4_omega, self.delta4_phase),
         )
 
+    def sinusoids(self, deltas: bool = True) -> tuple[Array, Array]:
+        """Frequencies and initial angles of the scenario's sinusoids, each written as
+        ``cos(ω t + α)``: the force wave first, then (if ``deltas``) the δ2 and δ4 terms
+        (``sin(ω t + φ) = cos(ω t + φ − π/2)``). Shapes ``(K,)``; see :meth:`forcing`."""
+        omegas = [jnp.reshape(jnp.asarray(self.omega), (1,))]
+        angles = [jnp.reshape(jnp.asarray(self.phase), (1,))]
+        if deltas:
+            for w, ph in ((self.delta2_omega, self.delta2_phase), (self.delta4_omega, self.delta4_phase)):
+                omegas.append(jnp.asarray(w))
+                angles.append(jnp.asarray(ph) - 0.5 * jnp.pi)
+        return jnp.concatenate(omegas), jnp.concatenate(angles)
+
+    def forcing(self, t: ArrayLike, waves: Array) -> tuple[Array, Array, Array]:
+        """``(force(t), δ2(t), δ4(t))`` given ``waves = cos(ω t + α)`` of :meth:`sinusoids`
+        (with the δ terms, or only the force wave, in which case δ2 = δ4 = 0). Lets the
+        simulator advance the sinusoids by exact rotations instead of calling ``cos``."""
+        on = (t >= self.t_on) & (t <= self.t_off)
+        wave = self.amplitude * waves[0]
+        force = jnp.where(on, wave, jnp.zeros_like(wave)) + self.bias
+        if waves.shape[0] == 1:
+            zero = jnp.zeros_like(force)
+            return force, zero, zero
+        n = N_DELTA_TERMS
+        d2 = jnp.sum(jnp.asarray(self.delta2_amp) * waves[1 : 1 + n])
+        d4 = jnp.sum(jnp.asarray(self.delta4_amp) * waves[1 + n : 1 + 2 * n])
+        return force, d2, d4
+
     def measurement_noise(self, step: ArrayLike, dtype) -> Array:
         """Noise on the state seen by the controller at integration step ``step``; the same
         step always gets the same noise, so a scenario replays exactly."""

@@ -69,6 +69,7 @@ def rk4_step(
 
 class _Carry(NamedTuple):
     x: Array
+    waves: tuple[Array, Array]  # (cos, sin) of the scenario's sinusoid angles at this step
     diverged: Array
     t_diverged: Array
     min_abs_coeff: Array
@@ -225,33 +226,59 @@ def closed_loop(
     dtype = x0.dtype
     true_plant = scenario.plant(plant)
 
-    def rates(x: Array, u: Array, t: Array) -> Array:
+    # The force wave and the δ terms are cos(ω t + α). A transcendental whose argument grows
+    # with t costs far more inside the fused step than its count suggests (measured: the
+    # forcing alone doubled a step's time), so the carry holds (cos, sin) of each angle at
+    # the step's start and the stages' values come from exact rotations by ω·dt/2 and ω·dt.
+    omega, alpha = scenario.sinusoids(features.deltas)
+    omega, alpha = omega.astype(dtype), alpha.astype(dtype)
+    rot_half = (jnp.cos(0.5 * dt * omega), jnp.sin(0.5 * dt * omega))
+    rot_full = (jnp.cos(dt * omega), jnp.sin(dt * omega))
+
+    def rotate(waves: tuple[Array, Array], rot: tuple[Array, Array]) -> tuple[Array, Array]:
+        (c, s), (cr, sr) = waves, rot
+        return c * cr - s * sr, s * cr + c * sr
+
+    def rates(x: Array, u: Array, t: Array, cos_waves: Array) -> Array:
+        force, d2, d4 = scenario.forcing(t, cos_waves)
         if features.deltas:
-            d2, d4 = scenario.deltas(t)
-            return cart_pole_dynamics(true_plant, x, u + scenario.force(t), d2, d4)
-        return cart_pole_dynamics(true_plant, x, u + scenario.force(t))
+            return cart_pole_dynamics(true_plant, x, u + force, d2, d4)
+        return cart_pole_dynamics(true_plant, x, u + force)
 
     def control(x: Array, t: Array, noise: Array | None) -> tuple[Array, ControlOutput]:
         out = controller(x if noise is None else x + noise, t)
         return jnp.clip(out.u, -u_max, u_max), out
 
-    def advance(x: Array, t: Array, u: Array, noise: Array | None) -> tuple[Array, Array]:
-        """RK4 step; returns the new state and whether the law stayed in its domain.
+    def advance(
+        x: Array, t: Array, u: Array, noise: Array | None, waves: tuple[Array, Array]
+    ) -> tuple[Array, Array, tuple[Array, Array]]:
+        """RK4 step; returns the new state, whether the law stayed in its domain, and the
+        sinusoids' (cos, sin) at the next step.
 
         ``u`` is the law at the step's start; continuous mode reuses it as the first stage
         and holds the step's measurement noise over its stages."""
-        k1 = rates(x, u, t)
-        if mode == "sampled":
-            return rk4_step(lambda tt, xx: rates(xx, u, tt), t, x, dt, k1=k1), jnp.array(True)
+        mid, end = rotate(waves, rot_half), rotate(waves, rot_full)
+        cos_at = {0.0: waves[0], 0.5: mid[0], 1.0: end[0]}  # by stage offset / dt
         oks = []
 
-        def f(tt: Array, xx: Array) -> Array:
+        def f(tt: Array, xx: Array, offset: float) -> Array:
+            if mode == "sampled":
+                return rates(xx, u, tt, cos_at[offset])
             u_stage, out = control(xx, tt, noise)
             oks.append(out.ok)
-            return rates(xx, u_stage, tt)
+            return rates(xx, u_stage, tt, cos_at[offset])
 
-        x_next = rk4_step(f, t, x, dt, k1=k1)
-        return x_next, jnp.all(jnp.stack(oks))
+        k1 = rates(x, u, t, waves[0])
+        h = 0.5 * dt
+        k2 = f(t + h, x + h * k1, 0.5)
+        k3 = f(t + h, x + h * k2, 0.5)
+        k4 = f(t + dt, x + dt * k3, 1.0)
+        x_next = x + dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        # One Newton step towards cos² + sin² = 1 keeps rounding from growing the amplitude.
+        c, s = end
+        k = 1.5 - 0.5 * (c * c + s * s)
+        law_ok = jnp.all(jnp.stack(oks)) if oks else jnp.array(True)
+        return x_next, law_ok, (c * k, s * k)
 
     def evaluate(carry: _Carry, i: Array) -> tuple[Array, Array, ControlOutput, Array | None]:
         t = jnp.asarray(i).astype(dtype) * dt
@@ -273,7 +300,7 @@ def closed_loop(
     def step(carry: _Carry, i: Array) -> tuple[_Carry, Sample]:
         t, u, out, noise = evaluate(carry, i)
         live = ~carry.diverged
-        x_next, law_ok = advance(carry.x, t, u, noise)
+        x_next, law_ok, waves = advance(carry.x, t, u, noise, carry.waves)
         bad = (
             ~jnp.all(jnp.isfinite(x_next))
             | ~law_ok
@@ -284,6 +311,7 @@ def closed_loop(
         diverged = carry.diverged | bad
         new_carry = _Carry(
             x=jnp.where(diverged, carry.x, x_next),
+            waves=waves,
             diverged=diverged,
             t_diverged=jnp.where(bad & live, t + dt, carry.t_diverged),
             min_abs_coeff=jnp.where(
@@ -301,6 +329,7 @@ def closed_loop(
 
     init = _Carry(
         x=x0,
+        waves=(jnp.cos(alpha), jnp.sin(alpha)),
         diverged=jnp.array(False),
         t_diverged=jnp.asarray(jnp.inf, dtype=dtype),
         min_abs_coeff=jnp.asarray(jnp.inf, dtype=dtype),

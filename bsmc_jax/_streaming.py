@@ -205,27 +205,28 @@ def stream_metrics(
         u_prev=zero,
     )
     C = max(1, math.ceil(n / N_SEGMENTS))
-    n_seg = math.ceil(n / C)
+    n_full, rem = divmod(n, C)
 
-    def masked_step(state, i):
+    def plain_step(state, i):
         carry, streams = state
-        new_carry, smp = step(carry, i)
-        valid = i < n
-        carry = jax.tree.map(lambda a, b: jnp.where(valid, a, b), new_carry, carry)
-        streams = jax.tree.map(
-            lambda a, b: jnp.where(valid, a, b), observe(streams, smp, i, valid), streams
-        )
-        return (carry, streams), None
+        carry, smp = step(carry, i)
+        return (carry, observe(streams, smp, i, jnp.array(True))), None
 
     def segment(state, j):
-        carry, streams = state
-        peaks = jnp.stack([streams.signals[k].P for k in range(_RISE_PAIRS)])
-        state, _ = jax.lax.scan(masked_step, state, j * C + jnp.arange(C))
-        return state, (carry, peaks)
+        peaks = jnp.stack([state[1].signals[k].P for k in range(_RISE_PAIRS)])
+        new_state, _ = jax.lax.scan(plain_step, state, j * C + jnp.arange(C))
+        return new_state, (state[0], peaks)
 
-    (carry, streams), (checkpoints, seg_peaks) = jax.lax.scan(
-        segment, (init, streams0), jnp.arange(n_seg)
-    )
+    # Whole segments, then the shorter last one (if any): no per-step masking.
+    state, (checkpoints, seg_peaks) = jax.lax.scan(segment, (init, streams0), jnp.arange(n_full))
+    if rem:
+        last_peaks = jnp.stack([state[1].signals[k].P for k in range(_RISE_PAIRS)])
+        checkpoints = jax.tree.map(
+            lambda a, b: jnp.concatenate([a, b[None]]), checkpoints, state[0]
+        )
+        seg_peaks = jnp.concatenate([seg_peaks, last_peaks[None]])
+        state, _ = jax.lax.scan(plain_step, state, n_full * C + jnp.arange(rem))
+    carry, streams = state
     final = sample_at(carry, jnp.asarray(n))
     streams = observe(streams, final, jnp.asarray(n), jnp.array(False))
 
