@@ -98,7 +98,10 @@ class Scenario:
         omegas = [jnp.reshape(jnp.asarray(self.omega), (1,))]
         angles = [jnp.reshape(jnp.asarray(self.phase), (1,))]
         if deltas:
-            for w, ph in ((self.delta2_omega, self.delta2_phase), (self.delta4_omega, self.delta4_phase)):
+            for w, ph in (
+                (self.delta2_omega, self.delta2_phase),
+                (self.delta4_omega, self.delta4_phase),
+            ):
                 omegas.append(jnp.asarray(w))
                 angles.append(jnp.asarray(ph) - 0.5 * jnp.pi)
         return jnp.concatenate(omegas), jnp.concatenate(angles)
