@@ -146,6 +146,10 @@ def build_parser() -> argparse.ArgumentParser:
     o.add_argument("--summary", metavar="FILE.json", help="summary statistics as JSON")
     o.add_argument("--plot", metavar="FILE.png", help="histograms of settling time, peak, energy")
     o.add_argument("--worst", type=_positive_int("--worst"), default=5, help="worst cases listed")
+
+    from tuning.cli import add_parser as add_tune_parser
+
+    add_tune_parser(sub, sys.modules[__name__])
     return parser
 
 
@@ -295,13 +299,14 @@ def _load_spec(args: argparse.Namespace) -> Any:
         raise BadInput(str(e)) from None
 
 
-def _run_options(args: argparse.Namespace) -> dict[str, Any]:
-    """The simulation settings shared by ``simulate`` and ``batch``."""
+def _run_options(args: argparse.Namespace, spec: Any) -> dict[str, Any]:
+    """The simulation settings shared by ``simulate`` and ``batch`` (``--u-max`` over the
+    gains file's ``controller.u_max``)."""
     return dict(
         T=args.T,
         dt=args.dt,
         mode=args.mode,
-        u_max=math.inf if args.u_max is None else args.u_max,
+        u_max=spec.u_max if args.u_max is None else args.u_max,
         theta_max=args.theta_max,
     )
 
@@ -423,7 +428,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         jax.tree.map(np.asarray, scenario),
     )
     t0 = time.perf_counter()
-    traj = simulate(ctrl, scenario, **_run_options(args), plant=plant)
+    traj = simulate(ctrl, scenario, **_run_options(args, spec), plant=plant)
     m = jax.jit(trajectory_metrics)(traj, scenario)
     jax.block_until_ready(m)
     elapsed = time.perf_counter() - t0
@@ -578,7 +583,7 @@ def cmd_batch(args: argparse.Namespace) -> int:
         result = simulate_batch(
             ctrl,
             scenarios,
-            **_run_options(args),
+            **_run_options(args, spec),
             plant=plant,
             chunk=args.chunk,
             progress=_Progress(args.n, steps),
@@ -670,6 +675,12 @@ def cmd_batch(args: argparse.Namespace) -> int:
     return 130 if interrupted else 0
 
 
+def cmd_tune(args: argparse.Namespace) -> int:
+    from tuning.cli import run
+
+    return run(args, sys.modules[__name__])
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     try:
@@ -677,7 +688,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.command is None:
             parser.print_help()
             return EXIT_BAD_INPUT
-        return {"simulate": cmd_simulate, "batch": cmd_batch}[args.command](args)
+        return {"simulate": cmd_simulate, "batch": cmd_batch, "tune": cmd_tune}[args.command](args)
     except BadInput as e:
         print(f"bsmc: error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT

@@ -34,6 +34,8 @@ class GainsFile:
         variant: ``"paper"`` or ``"exact"``.
         switching: ``"tanh"``, ``"sat"`` or ``"hard"``.
         epsilon: switching boundary-layer width ``ε``.
+        u_max: actuator limit [N] the gains were tuned with (``controller.u_max`` in the
+            file, optional; absent or ``null`` means no limit).
         plant: nominal plant the gains were designed for.
         objective: tuning objective settings (free-form; filled by the tuner).
         metrics: ``initial`` / ``train`` / ``validation`` metrics (free-form).
@@ -44,6 +46,7 @@ class GainsFile:
     variant: str = "paper"
     switching: str = "tanh"
     epsilon: float = 0.01
+    u_max: float = math.inf
     plant: CartPoleParams = dataclasses.field(default_factory=CartPoleParams)
     objective: dict[str, Any] = dataclasses.field(default_factory=dict)
     metrics: dict[str, Any] = dataclasses.field(default_factory=dict)
@@ -60,6 +63,7 @@ class GainsFile:
                 "variant": self.variant,
                 "switching": self.switching,
                 "epsilon": float(self.epsilon),
+                **({"u_max": float(self.u_max)} if math.isfinite(self.u_max) else {}),
             },
             "plant": {k: float(getattr(self.plant, k)) for k in _PLANT_KEYS},
             "objective": _json_safe(self.objective),
@@ -81,13 +85,15 @@ def _json_safe(value: Any) -> Any:
     return value
 
 
-def _section(doc: dict, key: str, keys: tuple[str, ...] | set[str], err) -> dict:
+def _section(
+    doc: dict, key: str, keys: tuple[str, ...] | set[str], err, optional: tuple[str, ...] = ()
+) -> dict:
     if key not in doc:
         raise err(f"missing field '{key}'")
     sec = doc[key]
     if not isinstance(sec, dict):
         raise err(f"field '{key}' must be an object")
-    unknown = sorted(set(sec) - set(keys))
+    unknown = sorted(set(sec) - set(keys) - set(optional))
     if unknown:
         raise err(f"unknown field '{key}.{unknown[0]}'")
     for k in keys:
@@ -139,7 +145,7 @@ def parse_gains_json(doc: Any, source: str = "gains file") -> GainsFile:
     except ValueError as e:
         raise err(f"field {e}") from None
 
-    c = _section(doc, "controller", ("variant", "switching", "epsilon"), err)
+    c = _section(doc, "controller", ("variant", "switching", "epsilon"), err, ("u_max",))
     if c["variant"] not in VARIANTS:
         raise err(f"field 'controller.variant' must be one of {VARIANTS}, got {c['variant']!r}")
     if c["switching"] not in SWITCHING_KINDS:
@@ -147,6 +153,8 @@ def parse_gains_json(doc: Any, source: str = "gains file") -> GainsFile:
             f"field 'controller.switching' must be one of {SWITCHING_KINDS}, got {c['switching']!r}"
         )
     epsilon = _number(c["epsilon"], "controller.epsilon", err)
+    u_max = c.get("u_max")
+    u_max = math.inf if u_max is None else _number(u_max, "controller.u_max", err)
 
     p = _section(doc, "plant", _PLANT_KEYS, err)
     plant = CartPoleParams(**{k: _number(p[k], f"plant.{k}", err) for k in _PLANT_KEYS})
@@ -162,6 +170,7 @@ def parse_gains_json(doc: Any, source: str = "gains file") -> GainsFile:
         variant=c["variant"],
         switching=c["switching"],
         epsilon=epsilon,
+        u_max=u_max,
         plant=plant,
         **extras,
     )

@@ -228,6 +228,9 @@ def main() -> None:
     ap.add_argument("--baseline-B", type=int, default=1000, help="batch for the comparisons")
     ap.add_argument("--json", help="also write all figures to this JSON file")
     ap.add_argument("--only-baselines", action="store_true", help="skip the B × mode × dtype table")
+    ap.add_argument("--modes", nargs="+", default=["sampled", "continuous"])
+    ap.add_argument("--dtypes", nargs="+", default=["float32", "float64"])
+    ap.add_argument("--baseline-T", type=float, help="horizon of the comparisons (default --T)")
     ap.add_argument("--_one", help=argparse.SUPPRESS)
     args = ap.parse_args()
 
@@ -260,8 +263,8 @@ def main() -> None:
         f"{'scen-steps/s':>14}{'peak MiB':>10}"
     )
     for B in [] if args.only_baselines else args.B:
-        for mode in ("sampled", "continuous"):
-            for dtype in ("float32", "float64"):
+        for mode in args.modes:
+            for dtype in args.dtypes:
                 r = sub(
                     dict(
                         kind="config",
@@ -283,7 +286,7 @@ def main() -> None:
         dict(
             kind="baselines",
             B=args.baseline_B,
-            T=args.T,
+            T=args.baseline_T or args.T,
             dt=args.dt,
             subset=args.subset,
             ivp_subset=args.ivp_subset,

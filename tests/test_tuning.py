@@ -1,0 +1,189 @@
+"""The tuner (issue 4): surrogate, gradients in both modes, one compiled step, resume."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from bsmc_jax import BSMC, paper_scenario, signal_metrics, simulate
+from tuning.objective import Objective, soft_settling_time
+from tuning.tuner import (
+    Bounds,
+    TuneConfig,
+    TuneError,
+    Tuner,
+    from_gains,
+    make_loss,
+    to_gains,
+    tune,
+    value_and_grad,
+)
+
+# A small but complete configuration: 4 + 4 scenarios, 4 s at 10 ms.
+TINY = TuneConfig(n_train=4, n_val=4, T=4.0, dt=0.01, steps=4, val_every=2, lr=0.05, restarts=2)
+
+
+def test_surrogate_tends_to_the_hard_settling_time():
+    traj = simulate(BSMC(), paper_scenario(0.5, disturbance="none"), T=8.0, dt=1e-3)
+    t, x = traj.t[:-1], traj.x[:-1]
+    for idx in (0, 2):  # cart, pendulum
+        hard = float(signal_metrics(t, x[:, idx]).settling_time)  # independent implementation
+        errors = []
+        for tau in (1.0, 0.1, 0.01, 0.001):
+            soft, hard_scan = soft_settling_time(t, x[:, idx], 1e-3, 0.01, tau, tau / 10)
+            assert float(hard_scan) == pytest.approx(hard, abs=1e-12)
+            errors.append(abs(float(soft) - hard))
+        assert errors[-1] < 2e-3, errors
+        assert errors[-1] <= errors[0] + 1e-12
+
+
+def test_surrogate_with_reentries_tends_to_the_last_exit():
+    # Leaves the band at 1 s, re-enters, leaves again until 3 s: settling 3 s (+ one step).
+    dt = 1e-3
+    t = jnp.arange(0.0, 6.0, dt)
+    e = jnp.where(t < 1.0, 1.0, jnp.where(t < 2.0, 0.001, jnp.where(t < 3.0, 0.5, 0.0)))
+    hard = float(signal_metrics(t, e).settling_time)
+    assert hard == pytest.approx(3.0, abs=2 * dt)
+    errs = [
+        abs(float(soft_settling_time(t, e, dt, 0.01, tau, 0.05)[0]) - hard)
+        for tau in (1.0, 0.1, 0.01)
+    ]
+    assert errs[0] > errs[1] > errs[2] and errs[2] < 1e-3, errs
+
+
+def test_reparameterisation_round_trip_and_bounds():
+    b = Bounds(low=(0.1,) * 4 + (0.0,) * 4, high=(25.0,) * 4 + (0.5,) * 4)
+    theta = np.array([2.45, 2.41, 2.40, 2.24, 0.006, 0.006, 0.3, 0.006])
+    np.testing.assert_allclose(
+        np.asarray(to_gains(jnp.asarray(from_gains(theta, b)), b)), theta, rtol=1e-12
+    )
+    g = np.asarray(to_gains(jnp.array([-40.0, 40.0] * 4), b))
+    assert np.all(g >= np.array(b.low)) and np.all(g <= np.array(b.high))
+
+
+def _loss_and_grads(cfg):
+    train = Tuner(cfg).train
+    z0 = jnp.asarray(from_gains(np.asarray(cfg.init), cfg.bounds))
+    return train, z0
+
+
+def test_reverse_and_forward_gradients_agree_with_finite_differences():
+    cfg = dataclasses.replace(TINY, objective=Objective(w_tv=0.01, w_overshoot=0.5))
+    train, z0 = _loss_and_grads(cfg)
+    (J_rev, _), g_rev = jax.jit(value_and_grad(cfg))(z0, train)
+    (J_fwd, _), g_fwd = jax.jit(value_and_grad(dataclasses.replace(cfg, grad="fwd")))(z0, train)
+    assert float(J_rev) == pytest.approx(float(J_fwd), rel=1e-12)
+    np.testing.assert_allclose(np.asarray(g_fwd), np.asarray(g_rev), rtol=1e-8, atol=1e-12)
+    loss = jax.jit(lambda z: make_loss(cfg)(z, train)[0])
+    h = 1e-5
+    fd = np.array(
+        [(float(loss(z0.at[i].add(h))) - float(loss(z0.at[i].add(-h)))) / (2 * h) for i in range(8)]
+    )
+    scale = np.max(np.abs(fd))
+    np.testing.assert_allclose(np.asarray(g_rev), fd, rtol=1e-5, atol=1e-5 * scale)
+
+
+@pytest.fixture(scope="module")
+def tiny_tuner():
+    return Tuner(TINY)
+
+
+def test_step_compiles_once_and_lowers_the_training_cost(tiny_tuner):
+    res = tune(TINY, tuner=tiny_tuner)
+    assert tiny_tuner.traces == 1  # steps 2..4 reused the compiled step
+    assert res.steps_done == 4 and res.stopped == "finished"
+    assert res.history.train_cost[-1] < res.history.train_cost[0]
+    assert res.best_val_cost == min(res.history.val_cost)
+    lo, hi = np.array(TINY.bounds.low), np.array(TINY.bounds.high)
+    theta = np.concatenate([res.gains.eta, res.gains.gamma])
+    assert np.all((theta > lo) & (theta < hi))
+
+
+def test_resume_after_interrupt_equals_uninterrupted_run(tiny_tuner, tmp_path):
+    full = tune(TINY, tuner=tiny_tuner)
+
+    def stop_at_3(step, J, v):
+        if step == 3:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        tune(TINY, tuner=tiny_tuner, checkpoint=tmp_path, checkpoint_every=100, on_step=stop_at_3)
+    resumed = tune(TINY, tuner=tiny_tuner, checkpoint=tmp_path, resume=True)
+    np.testing.assert_array_equal(resumed.gains.eta, full.gains.eta)
+    np.testing.assert_array_equal(resumed.gains.gamma, full.gains.gamma)
+    assert resumed.history == full.history
+    other = dataclasses.replace(TINY, lr=0.01)
+    with pytest.raises(TuneError, match="other settings"):
+        tune(other, tuner=Tuner(other), checkpoint=tmp_path, resume=True)
+
+
+def test_non_finite_objective_stops_and_keeps_the_best_gains(tiny_tuner):
+    # The closed loop guards divergence, so a NaN objective needs an injected fault: the
+    # compiled step's result at step 2 is replaced by a NaN cost flagged as non-finite.
+    step = tiny_tuner.step
+
+    def faulty(state, train):
+        new, J, finite = step(state, train)
+        bad = int(new.step) == 2
+        return new, jnp.where(bad, jnp.nan, J), finite & (not bad)
+
+    tiny_tuner.step = faulty
+    try:
+        res = tune(TINY, tuner=tiny_tuner)
+    finally:
+        tiny_tuner.step = step
+    assert res.stopped == "non-finite objective"
+    assert res.steps_done == 2 and math.isnan(res.history.train_cost[-1])
+    assert res.best_step == 0 and res.best_val_cost == res.history.val_cost[0]
+    z0 = tiny_tuner.init_state().z  # the starts; the best of them on validation is kept
+    k = int(np.argmin(np.asarray(tiny_tuner.evaluate(z0, tiny_tuner.val)[0])))
+    np.testing.assert_allclose(
+        np.concatenate([res.gains.eta, res.gains.gamma]),
+        np.asarray(to_gains(z0[k], TINY.bounds)),
+        rtol=1e-12,
+    )
+
+
+def test_restarts_keep_the_best_start_on_validation(tiny_tuner):
+    state = tiny_tuner.init_state()
+    assert state.z.shape == (2, 8)
+    assert not np.allclose(state.z[0], state.z[1])
+    res = tune(TINY, tuner=tiny_tuner)
+    J, _ = tiny_tuner.evaluate(state.z, tiny_tuner.val)
+    assert res.best_val_cost <= float(np.min(np.asarray(J))) + 1e-12
+    assert tiny_tuner.traces == 1
+
+
+@pytest.mark.parametrize(
+    "make, match",
+    [
+        (
+            lambda: Bounds(low=(5.0,) * 4 + (1e-4,) * 4, high=(1.0,) * 4 + (0.5,) * 4),
+            "lower 5.0 must be < upper 1.0",
+        ),
+        (
+            lambda: dataclasses.replace(TINY, bounds=Bounds(low=(3.0,) * 4 + (1e-4,) * 4)),
+            "outside the bounds",
+        ),
+        (lambda: dataclasses.replace(TINY, optimizer="nope"), "unknown optimizer"),
+        (lambda: dataclasses.replace(TINY, steps=0), "steps must be a positive integer"),
+        (lambda: dataclasses.replace(TINY, grad="sideways"), "unknown gradient mode"),
+        (lambda: dataclasses.replace(TINY, T=1.005), "whole number of steps"),
+    ],
+)
+def test_bad_settings_name_the_problem(make, match):
+    with pytest.raises(TuneError, match=match):
+        make()
+
+
+def test_objective_rejects_negative_weights_and_unknown_aggregation():
+    with pytest.raises(ValueError, match="w_energy must be >= 0"):
+        Objective(w_energy=-1.0)
+    with pytest.raises(ValueError, match="unknown aggregate"):
+        Objective(aggregate="median")
+    assert math.isfinite(Objective(aggregate="cvar", alpha=0.5).alpha)
