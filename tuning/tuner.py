@@ -133,7 +133,7 @@ class TuneConfig:
     dt: float = 2e-3
     mode: str = "sampled"
     steps: int = 60
-    lr: float = 0.05
+    lr: float = 0.03
     optimizer: str = "adam"
     schedule: str = "cosine"
     clip: float = 1.0

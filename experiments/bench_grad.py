@@ -1,0 +1,113 @@
+"""Cost of one value-and-gradient of the tuning objective against one forward evaluation.
+
+For ``B`` scenarios (default 256), ``T = 40 s``, ``dt = 1 ms`` (sampled mode, float64), times
+one objective evaluation and one value-and-gradient with respect to the eight gains in each
+gradient mode — reverse (``jax.checkpoint`` on the scan body) and forward (``jax.jacfwd``,
+eight tangents) — and reports compile time, the median run time over ``--repeats``, the
+ratio to the forward evaluation and the peak resident memory. Each measurement runs in a
+fresh process, so the peak memory is that of one mode. A script, not a test.
+
+Usage: ``python experiments/bench_grad.py [--B 256] [--T 40] [--dt 0.001] [--repeats 3]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import statistics
+import subprocess
+import sys
+import time
+
+
+def one(kind: str, B: int, T: float, dt: float, repeats: int) -> dict:
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
+    import numpy as np
+
+    from tuning.tuner import TuneConfig, Tuner, from_gains, make_loss, value_and_grad
+
+    cfg = TuneConfig(n_train=B, n_val=1, T=T, dt=dt, grad="fwd" if kind == "fwd" else "rev")
+    train = Tuner(cfg).train
+    z = jnp.asarray(from_gains(np.asarray(cfg.init), cfg.bounds))
+    if kind == "value":
+        f = jax.jit(lambda z, s: make_loss(cfg)(z, s)[0])
+    else:
+        f = jax.jit(lambda z, s: value_and_grad(cfg)(z, s)[1])
+    t0 = time.perf_counter()
+    compiled = f.lower(z, train).compile()
+    compile_s = time.perf_counter() - t0
+    jax.block_until_ready(compiled(z, train))
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(compiled(z, train))
+        times.append(time.perf_counter() - t0)
+    return {
+        "kind": kind,
+        "compile_s": compile_s,
+        "run_s": statistics.median(times),
+        "peak_rss_MiB": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--B", type=int, default=256)
+    ap.add_argument("--T", type=float, default=40.0)
+    ap.add_argument("--dt", type=float, default=1e-3)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--json", help="also write the figures to this JSON file")
+    ap.add_argument("--_one", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args._one:
+        print(json.dumps(one(args._one, args.B, args.T, args.dt, args.repeats)))
+        return
+    print(
+        f"machine: {platform.node()}, {os.cpu_count()} CPUs; B = {args.B}, T = {args.T:g} s, "
+        f"dt = {args.dt:g} s, sampled, float64, median of {args.repeats}"
+    )
+    rows = {}
+    for kind in ("value", "rev", "fwd"):
+        cmd = [
+            sys.executable,
+            __file__,
+            "--_one",
+            kind,
+            "--B",
+            str(args.B),
+            "--T",
+            str(args.T),
+            "--dt",
+            str(args.dt),
+            "--repeats",
+            str(args.repeats),
+        ]
+        res = subprocess.run(cmd, capture_output=True, text=True)
+        if res.returncode != 0:
+            raise SystemExit(f"{kind} failed:\n{res.stderr[-3000:]}")
+        r = json.loads(res.stdout.strip().splitlines()[-1])
+        rows[kind] = r
+        ratio = r["run_s"] / rows["value"]["run_s"]
+        label = {
+            "value": "objective only",
+            "rev": "value+grad, reverse",
+            "fwd": "value+grad, forward",
+        }
+        print(
+            f"  {label[kind]:<22} compile {r['compile_s']:6.1f} s  run {r['run_s']:8.2f} s  "
+            f"x{ratio:5.2f} of forward  peak RSS {r['peak_rss_MiB']:7.0f} MiB",
+            flush=True,
+        )
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(rows, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()

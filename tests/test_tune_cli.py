@@ -1,0 +1,143 @@
+"""`bsmc tune` as a user runs it: its gains file, its plot, its bad-input handling."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from bsmc_jax._cli import main
+
+TINY = [
+    "--train",
+    "3",
+    "--val",
+    "3",
+    "--steps",
+    "2",
+    "--T",
+    "3",
+    "--dt",
+    "0.01",
+    "--val-every",
+    "1",
+]
+
+
+def _run(args, cwd):
+    env = dict(os.environ, BSMC_CACHE_DIR="off", MPLBACKEND="Agg")
+    return subprocess.run(
+        [sys.executable, "-m", "bsmc_jax", *args],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=cwd,
+        timeout=600,
+    )
+
+
+@pytest.fixture(scope="module")
+def tuned(tmp_path_factory):
+    d = tmp_path_factory.mktemp("tune")
+    res = _run(["tune", *TINY, "--out", "g.json", "--plot", "curve.png", "--seed", "5"], d)
+    return d, res
+
+
+def test_tune_writes_a_gains_file_whose_metrics_bsmc_batch_reproduces(tuned):
+    d, res = tuned
+    assert res.returncode == 0, res.stderr
+    doc = json.loads((d / "g.json").read_text())
+    assert doc["schema"] == "bsmc-gains/1"
+    assert set(doc["metrics"]) == {"initial", "train", "validation"}
+    assert set(doc["metrics"]["initial"]) == {"train", "validation"}
+    prov = doc["provenance"]
+    for key in ("created", "bsmc_jax", "jax", "seed", "steps", "command", "scenarios"):
+        assert key in prov
+    sc = prov["scenarios"]
+    assert sc["validation"] == {"seed": 6, "n": 3} and sc["train"] == {"seed": 5, "n": 3}
+    assert doc["controller"]["u_max"] == 30.0
+    assert "validation batch" in res.stdout and "initial" in res.stdout
+    assert (d / "curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # Re-simulate the written gains on the recorded validation scenarios with bsmc batch.
+    (d / "ranges.json").write_text(json.dumps(sc["ranges"]))
+    rc = main(
+        [
+            "batch",
+            "--gains",
+            str(d / "g.json"),
+            "--n",
+            "3",
+            "--seed",
+            "6",
+            "--ranges",
+            str(d / "ranges.json"),
+            "--T",
+            "3",
+            "--dt",
+            "0.01",
+            "--summary",
+            str(d / "s.json"),
+        ]
+    )
+    assert rc == 0
+    s = json.loads((d / "s.json").read_text())
+    v = doc["metrics"]["validation"]
+    assert s["success_rate"] == v["success_rate"]
+    for mine, theirs in (
+        ("settling_time_theta_mean", ("pendulum.settling_time", "mean")),
+        ("settling_time_p_p95", ("cart.settling_time", "p95")),
+        ("energy_mean", ("input.energy", "mean")),
+        ("total_variation_mean", ("input.total_variation", "mean")),
+        ("max_abs_u_max", ("input.max_abs_u", "max")),
+    ):
+        ref = s["metrics"][theirs[0]][theirs[1]]
+        if v[mine] is None:
+            assert ref is None
+        else:
+            assert v[mine] == pytest.approx(ref, rel=1e-9), mine
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--steps", "0"], "--steps must be > 0"),
+        (["--optimizer", "bogus"], "unknown optimizer 'bogus'"),
+        (["--objective", "energy=-1"], "w_energy must be >= 0"),
+        (["--objective", "speed=1"], "unknown entry 'speed=1'"),
+        (["--eta-bounds", "5", "1"], "lower 5.0 must be < upper 1.0"),
+        (["--eta-bounds", "3", "10"], "initial gain eta1 = 2.45 is outside the bounds"),
+        (["--init", "missing.json"], "--init: gains file missing.json"),
+        (["--resume"], "--resume needs --checkpoint DIR"),
+        (["--aggregate", "cvar:x"], "alpha is not a number"),
+        (["--aggregate", "cvar:1.5"], "alpha must be in [0, 1)"),
+        (["--lr", "0"], "lr must be a finite number > 0"),
+        (["--T", "1.005"], "whole number of steps"),
+        (["--out", "g.txt"], "must end in .json"),
+    ],
+)
+def test_bad_input_is_one_line_and_status_2(args, message, tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "gains.json").write_text("previous")
+    assert main(["tune", *args]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith("bsmc: error:"), err
+    assert message in err, err
+    assert (tmp_path / "gains.json").read_text() == "previous"  # untouched
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["gains.json"]
+
+
+def test_resume_from_a_checkpoint_of_other_settings_is_refused(tmp_path, capsys, monkeypatch):
+    from tuning.tuner import History, TuneConfig, Tuner, save_checkpoint
+
+    monkeypatch.chdir(tmp_path)
+    cfg = TuneConfig(steps=3)
+    tu = Tuner(cfg)
+    best = {"cost": 1.0, "z": [0.0] * 8, "step": 0, "since": 0}
+    save_checkpoint(tmp_path / "ck", cfg, tu.init_state(), best, History([], [], [], [], [], []))
+    assert main(["tune", "--steps", "4", "--checkpoint", "ck", "--resume"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "made with other settings" in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "gains.json").exists()
