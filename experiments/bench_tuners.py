@@ -215,8 +215,9 @@ def main() -> None:
     args = ap.parse_args()
     print(
         f"machine: {platform.node()}, {os.cpu_count()} CPUs, JAX {jax.__version__} "
-        f"({jax.default_backend()}); train {args.train}, val {args.val} scenarios, T = {args.T:g} s,"
-        f" dt = {args.dt:g} s, gradient steps {args.steps}, population {args.popsize}"
+        f"({jax.default_backend()}); train {args.train}, val {args.val} scenarios, "
+        f"T = {args.T:g} s, dt = {args.dt:g} s, gradient steps {args.steps}, "
+        f"population {args.popsize}"
     )
     results = [run_seed(s, args) for s in args.seeds]
     methods = ["gradient"] + [
