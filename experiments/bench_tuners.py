@@ -55,9 +55,9 @@ class Tracker:
         return self.used >= self.max_steps or time.perf_counter() - self.t0 >= self.max_time
 
     def __call__(self, z: np.ndarray) -> float:
-        if self.exhausted():
+        if self.exhausted() and self.used > 0:  # the start is always evaluated
             raise Budget
-        J = float(self.f(jnp.asarray(z)))
+        J = float(self.f(jnp.asarray(z, jnp.float64)))
         self.used += self.per_eval
         J = J if math.isfinite(J) else 1e12
         if J < self.best[0]:
@@ -69,7 +69,7 @@ class Tracker:
         """A population at once (vmapped), counted as len(Z) evaluations."""
         if self.exhausted():
             raise Budget
-        J = np.asarray(fv(jnp.asarray(Z)))
+        J = np.asarray(fv(jnp.asarray(Z, jnp.float64)))
         J = np.where(np.isfinite(J), J, 1e12)
         self.used += self.per_eval * len(Z)
         k = int(np.argmin(J))
@@ -143,19 +143,29 @@ def run_seed(seed: int, args) -> dict:
         **validation(best[1]),
     }
 
-    def cma(tr: Tracker, rng_seed: int):
-        from evosax.algorithms import CMA_ES
+    from evosax.algorithms import CMA_ES
 
-        es = CMA_ES(population_size=args.popsize, solution=jnp.zeros(8))
-        params = es.default_params.replace(std_init=0.5)
+    es = CMA_ES(population_size=args.popsize, solution=jnp.zeros(8))
+    es_params = es.default_params.replace(std_init=0.5)
+    es_init, es_ask, es_tell = jax.jit(es.init), jax.jit(es.ask), jax.jit(es.tell)
+    # Compile CMA-ES's ask/tell before the clock starts, like everything else.
+    _st = es_init(jax.random.key(0), jnp.asarray(z0), es_params)
+    _, _ka, _kt = jax.random.split(jax.random.key(1), 3)
+    _pop, _st2 = es_ask(_ka, _st, es_params)
+    _pop = jnp.asarray(np.asarray(_pop))
+    jax.block_until_ready(
+        es_tell(jax.random.key(2), _pop, jnp.zeros(args.popsize), _st2, es_params)
+    )
+
+    def cma(tr: Tracker, rng_seed: int):
         key = jax.random.key(rng_seed)
-        st = es.init(key, jnp.asarray(z0), params)
+        st = es_init(key, jnp.asarray(z0), es_params)
         tr(z0)
         while True:
             key, ka, kt = jax.random.split(key, 3)
-            pop, st = es.ask(ka, st, params)
+            pop, st = es_ask(ka, st, es_params)
             fit = tr.many(np.asarray(pop), fv_train)
-            st, _ = es.tell(kt, pop, jnp.asarray(fit), st, params)
+            st, _ = es_tell(kt, pop, jnp.asarray(fit), st, es_params)
 
     def random_search(tr: Tracker, rng_seed: int):
         rng = np.random.default_rng(rng_seed)
