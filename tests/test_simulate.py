@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from bsmc_jax import BSMC, Gains, Scenario, num_steps, paper_scenario, simulate
+from bsmc_jax import BSMC, CartPoleParams, Gains, Scenario, num_steps, paper_scenario, simulate
 
 T, DT = 2.0, 1e-2
 
@@ -161,3 +161,42 @@ def test_measurement_noise_is_reproducible_and_only_seen_by_the_controller():
         dt=DT,
     )
     assert float(np.max(np.abs(np.asarray(other.u - a.u)))) > 1e-3
+
+
+def test_sinusoids_advanced_by_rotation_match_direct_evaluation():
+    """The closed loop advances the force wave and the δ terms by exact rotations; after
+    40 000 steps they still equal cos(ωt + α), and forcing() equals force()/deltas()."""
+    import dataclasses
+
+    from bsmc_jax._simulate import Features, closed_loop
+
+    sc = dataclasses.replace(
+        paper_scenario(0.3),
+        delta2_amp=jnp.array([0.01, 0.02]),
+        delta2_omega=jnp.array([0.7, 4.9]),
+        delta2_phase=jnp.array([0.3, 5.0]),
+        delta4_amp=jnp.array([0.05, 0.03]),
+        delta4_omega=jnp.array([1.3, 3.1]),
+        delta4_phase=jnp.array([2.0, 1.0]),
+    )
+    omega, alpha = sc.sinusoids(deltas=True)
+    for t in (0.0, 12.345, 25.0, 39.9995):
+        force, d2, d4 = sc.forcing(t, jnp.cos(omega * t + alpha))
+        np.testing.assert_allclose(force, sc.force(t), rtol=1e-13, atol=1e-15)
+        np.testing.assert_allclose([d2, d4], sc.deltas(t), rtol=1e-13, atol=1e-15)
+    init, step, _ = closed_loop(
+        BSMC(),
+        sc,
+        CartPoleParams(),
+        (jnp.inf, 1.4, 50.0, 1e-3),
+        dt=1e-3,
+        mode="sampled",
+        features=Features(deltas=True, noise=False),
+    )
+    n = 40_000
+    carry, _ = jax.jit(
+        lambda c: jax.lax.scan(lambda c, i: (step(c, i)[0], None), c, jnp.arange(n))
+    )(init)
+    t_end = n * 1e-3
+    np.testing.assert_allclose(carry.waves[0], jnp.cos(omega * t_end + alpha), atol=1e-10)
+    np.testing.assert_allclose(carry.waves[1], jnp.sin(omega * t_end + alpha), atol=1e-10)
