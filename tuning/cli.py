@@ -288,7 +288,7 @@ def _plot_bytes(hist, fmt: str) -> bytes:
     a1.grid(alpha=0.3)
     a2.plot(hist.val_step, hist.val_settling_theta, "o-", ms=3, label="θ")
     a2.plot(hist.val_step, hist.val_settling_p, "s-", ms=3, label="p")
-    a2.set_ylabel("hard settling time,\nvalidation mean [s]")
+    a2.set_ylabel("hard settling time [s]\n(validation mean, settled runs)")
     a2.set_xlabel("gradient step")
     a2.legend()
     a2.grid(alpha=0.3)
