@@ -7,6 +7,11 @@ plant → regular form → control law → simulator → metrics → gains file.
 
 import importlib.metadata
 
+from ._baselines import LQR as LQR
+from ._baselines import SMC as SMC
+from ._baselines import linearize as linearize
+from ._baselines import lqr_gain as lqr_gain
+from ._baselines import smc_surface as smc_surface
 from ._batch import BatchResult as BatchResult
 from ._batch import batch_result_from_chunks as batch_result_from_chunks
 from ._batch import metric_columns as metric_columns
