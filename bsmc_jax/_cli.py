@@ -147,6 +147,25 @@ def build_parser() -> argparse.ArgumentParser:
     o.add_argument("--plot", metavar="FILE.png", help="histograms of settling time, peak, energy")
     o.add_argument("--worst", type=_positive_int("--worst"), default=5, help="worst cases listed")
 
+    rep = sub.add_parser(
+        "reproduce",
+        help="the paper's test for BSMC (Table 1 and tuned gains), LQR and SMC: Figs 2-5, Table 2",
+        description="Simulate the paper's test (theta0 = 0.5 rad, 0.3 cos t N on [20, 30] s) "
+        "for each controller and write Figs 2-5 (PNG) and Table 2 (Markdown and CSV) into "
+        "--outdir. Without --gains the tuned gains come from `bsmc tune` with its defaults "
+        "(written to OUTDIR/tuned_gains.json).",
+    )
+    rep.add_argument("--outdir", required=True, metavar="DIR", help="folder for the outputs")
+    rep.add_argument("--gains", metavar="FILE", help="tuned gains file (default: tune now)")
+    rep.add_argument(
+        "--controllers",
+        default="bsmc_table1,bsmc_tuned,lqr,smc",
+        help="comma-separated: bsmc_table1, bsmc_tuned, lqr, smc (all)",
+    )
+    rep.add_argument("--theta0", type=_finite("--theta0"), default=0.5, help="rod angle [rad]")
+    rep.add_argument("--T", type=_finite("--T"), default=40.0, help="horizon [s] (40)")
+    rep.add_argument("--dt", type=_finite("--dt"), default=1e-3, help="RK4 step [s] (0.001)")
+
     from tuning.cli import add_parser as add_tune_parser
 
     add_tune_parser(sub, sys.modules[__name__])
@@ -675,6 +694,64 @@ def cmd_batch(args: argparse.Namespace) -> int:
     return 130 if interrupted else 0
 
 
+def cmd_reproduce(args: argparse.Namespace) -> int:
+    from ._reproduce import CONTROLLER_NAMES
+
+    names = [c.strip() for c in args.controllers.split(",") if c.strip()]
+    for c in names:
+        if c not in CONTROLLER_NAMES:
+            raise BadInput(
+                f"--controllers: unknown controller {c!r}; expected {', '.join(CONTROLLER_NAMES)}"
+            )
+    if not names:
+        raise BadInput("--controllers: no controller given")
+    outdir = Path(args.outdir)
+    if outdir.exists() and not outdir.is_dir():
+        raise BadInput(f"--outdir {outdir}: not a folder")
+    parent = outdir if outdir.exists() else outdir.parent
+    if not parent.is_dir():
+        raise BadInput(f"--outdir {outdir}: folder {parent} does not exist")
+    if not os.access(parent, os.W_OK):
+        raise BadInput(f"--outdir {outdir}: folder {parent} is not writable")
+    from ._simulate import num_steps
+
+    try:
+        num_steps(args.T, args.dt)
+    except ValueError as e:
+        raise BadInput(str(e)) from None
+    if not abs(args.theta0) < 1.4:
+        raise BadInput(f"--theta0 {args.theta0}: must satisfy |theta0| < 1.4 rad")
+    spec = None
+    if "bsmc_tuned" in names and args.gains:
+        from ._gains_file import GainsFileError, load_gains_file
+
+        try:
+            spec = load_gains_file(args.gains)
+        except GainsFileError as e:
+            raise BadInput(str(e)) from None
+    outdir.mkdir(exist_ok=True)
+    if "bsmc_tuned" in names and spec is None:
+        from ._gains_file import load_gains_file
+
+        tuned = outdir / "tuned_gains.json"
+        print(f"no --gains: tuning with the defaults of `bsmc tune`, writing {tuned}")
+        rc = main(["tune", "--out", str(tuned)])
+        if rc != 0:
+            return rc
+        spec = load_gains_file(tuned)
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    _enable_compilation_cache()
+    from ._reproduce import reproduce
+
+    written = reproduce(outdir, names, spec, theta0=args.theta0, T=args.T, dt=args.dt)
+    print((outdir / "table2.md").read_text())
+    for p in written.values():
+        print(f"wrote {p}")
+    return 0
+
+
 def cmd_tune(args: argparse.Namespace) -> int:
     from tuning.cli import run
 
@@ -688,7 +765,12 @@ def main(argv: list[str] | None = None) -> int:
         if args.command is None:
             parser.print_help()
             return EXIT_BAD_INPUT
-        return {"simulate": cmd_simulate, "batch": cmd_batch, "tune": cmd_tune}[args.command](args)
+        return {
+            "simulate": cmd_simulate,
+            "batch": cmd_batch,
+            "tune": cmd_tune,
+            "reproduce": cmd_reproduce,
+        }[args.command](args)
     except BadInput as e:
         print(f"bsmc: error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT

@@ -164,11 +164,14 @@ def scenario_cost(
     dt: float,
     mode: str,
     features,
+    segment: int | None = None,
 ) -> ScenarioCost:
     """Simulate one scenario and return its cost parts; traceable, ``vmap`` it over a batch.
 
     The scan body is rematerialised in reverse mode (``jax.checkpoint``), so a gradient keeps
-    only the per-step carry, O(steps) per scenario.
+    only the per-step carry, O(steps) per scenario. With ``segment = S`` the steps are also
+    grouped in checkpointed segments of ``S``: a gradient then stores ``N/S + S`` carries
+    instead of ``N``, for one more forward pass.
     """
     init, step, _ = closed_loop(
         controller, scenario, plant, limits, dt=dt, mode=mode, features=features
@@ -205,7 +208,7 @@ def scenario_cost(
         )
         return (carry, acc), None
 
-    (carry, acc), _ = jax.lax.scan(jax.checkpoint(body), (init, acc0), jnp.arange(n))
+    (carry, acc) = _checkpointed_scan(body, (init, acc0), n, segment)
 
     def soft(s: _Soft) -> Array:
         return objective.tau_t * jax.nn.softplus(s.lse)
@@ -234,6 +237,22 @@ def scenario_cost(
         overshoot=overshoot,
         diverged=carry.diverged,
     )
+
+
+def _checkpointed_scan(body, state, n: int, segment: int | None):
+    step = jax.checkpoint(body)
+    if not segment or segment >= n:
+        return jax.lax.scan(step, state, jnp.arange(n))[0]
+    n_seg, rem = divmod(n, segment)
+
+    @jax.checkpoint
+    def seg(st, j):
+        return jax.lax.scan(step, st, j * segment + jnp.arange(segment))[0], None
+
+    state, _ = jax.lax.scan(seg, state, jnp.arange(n_seg))
+    if rem:
+        state, _ = jax.lax.scan(step, state, n_seg * segment + jnp.arange(rem))
+    return state
 
 
 def aggregate(costs: Array, diverged: Array, objective: Objective) -> Array:
