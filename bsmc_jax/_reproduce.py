@@ -113,7 +113,7 @@ def table_rows(runs: list[Run]) -> list[tuple[str, list[float]]]:
         out.append((full, vals, paper))
     for full, key in (
         ("Energy Σu²dt [N²·s]", "energy"),
-        ("max |u| [N]", "max_abs_u"),
+        ("Peak input magnitude max abs(u) [N]", "max_abs_u"),
         ("Total variation of u [N]", "total_variation"),
     ):
         out.append((full, [float(getattr(r.metrics.input, key)) for r in runs], None))
