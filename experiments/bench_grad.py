@@ -3,9 +3,10 @@
 For ``B`` scenarios (default 256), ``T = 40 s``, ``dt = 1 ms`` (sampled mode, float64), times
 one objective evaluation and one value-and-gradient with respect to the eight gains in each
 gradient mode — reverse (``jax.checkpoint`` on the scan body) and forward (``jax.jacfwd``,
-eight tangents) — and reports compile time, the median run time over ``--repeats``, the
-ratio to the forward evaluation and the peak resident memory. Each measurement runs in a
-fresh process, so the peak memory is that of one mode. A script, not a test.
+eight tangents) — and reports compile times, the median run times over ``--repeats``, their
+ratio and the peak resident memory. Each mode runs in a fresh process (so the peak memory is
+that mode's) that times the forward evaluation too, right before, so the ratio compares
+two timings from one process. A script, not a test.
 
 Usage: ``python experiments/bench_grad.py [--B 256] [--T 40] [--dt 0.001] [--repeats 3]``
 """
@@ -35,23 +36,33 @@ def one(kind: str, B: int, T: float, dt: float, repeats: int) -> dict:
     cfg = TuneConfig(n_train=B, n_val=1, T=T, dt=dt, grad="fwd" if kind == "fwd" else "rev")
     train = Tuner(cfg).train
     z = jnp.asarray(from_gains(np.asarray(cfg.init), cfg.bounds))
-    if kind == "value":
-        f = jax.jit(lambda z, s: make_loss(cfg)(z, s)[0])
-    else:
-        f = jax.jit(lambda z, s: value_and_grad(cfg)(z, s)[1])
-    t0 = time.perf_counter()
-    compiled = f.lower(z, train).compile()
-    compile_s = time.perf_counter() - t0
-    jax.block_until_ready(compiled(z, train))
-    times = []
-    for _ in range(repeats):
+    value = jax.jit(lambda z, s: make_loss(cfg)(z, s)[0])
+    grad = jax.jit(lambda z, s: value_and_grad(cfg)(z, s)[1])
+
+    def timed(f) -> tuple[float, float]:
         t0 = time.perf_counter()
+        compiled = f.lower(z, train).compile()
+        compile_s = time.perf_counter() - t0
         jax.block_until_ready(compiled(z, train))
-        times.append(time.perf_counter() - t0)
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            jax.block_until_ready(compiled(z, train))
+            times.append(time.perf_counter() - t0)
+        return compile_s, statistics.median(times)
+
+    # The forward evaluation is timed in the same process, right before, so the ratio does
+    # not mix two processes on a shared machine; peak memory is the process's, i.e. that
+    # of the gradient (the forward pass needs far less).
+    v_compile, v_run = timed(value)
+    g_compile, g_run = timed(grad)
     return {
         "kind": kind,
-        "compile_s": compile_s,
-        "run_s": statistics.median(times),
+        "value_compile_s": v_compile,
+        "value_run_s": v_run,
+        "compile_s": g_compile,
+        "run_s": g_run,
+        "ratio": g_run / v_run,
         "peak_rss_MiB": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
     }
 
@@ -73,7 +84,7 @@ def main() -> None:
         f"dt = {args.dt:g} s, sampled, float64, median of {args.repeats}"
     )
     rows = {}
-    for kind in ("value", "rev", "fwd"):
+    for kind in ("rev", "fwd"):
         cmd = [
             sys.executable,
             __file__,
@@ -93,15 +104,11 @@ def main() -> None:
             raise SystemExit(f"{kind} failed:\n{res.stderr[-3000:]}")
         r = json.loads(res.stdout.strip().splitlines()[-1])
         rows[kind] = r
-        ratio = r["run_s"] / rows["value"]["run_s"]
-        label = {
-            "value": "objective only",
-            "rev": "value+grad, reverse",
-            "fwd": "value+grad, forward",
-        }
+        label = {"rev": "reverse (checkpointed scan)", "fwd": "forward (jacfwd, 8 tangents)"}
         print(
-            f"  {label[kind]:<22} compile {r['compile_s']:6.1f} s  run {r['run_s']:8.2f} s  "
-            f"x{ratio:5.2f} of forward  peak RSS {r['peak_rss_MiB']:7.0f} MiB",
+            f"  {label[kind]:<30} objective: compile {r['value_compile_s']:5.1f} s, run "
+            f"{r['value_run_s']:6.2f} s | value+grad: compile {r['compile_s']:5.1f} s, run "
+            f"{r['run_s']:7.2f} s | x{r['ratio']:5.2f} | peak RSS {r['peak_rss_MiB']:6.0f} MiB",
             flush=True,
         )
     if args.json:
