@@ -86,7 +86,9 @@ def main() -> None:
     import matplotlib.pyplot as plt
     from matplotlib.colors import ListedColormap
 
-    fig, axes = plt.subplots(2, len(names), figsize=(4.3 * len(names), 7.6), squeeze=False)
+    fig, axes = plt.subplots(
+        2, len(names), figsize=(4.6 * len(names), 8.4), squeeze=False, constrained_layout=True
+    )
     cmap = plt.get_cmap("viridis").copy()
     for i, (gname, _, (xs, ys), (xl, yl)) in enumerate(grids):
         for j, name in enumerate(names):
