@@ -318,6 +318,22 @@ def _load_spec(args: argparse.Namespace) -> Any:
         raise BadInput(str(e)) from None
 
 
+def _load_ranges(args: argparse.Namespace) -> Any:
+    """``--ranges`` (or the defaults), validated, with ``theta0`` inside ``--theta-max``."""
+    from ._sampler import ScenarioRanges, load_ranges
+
+    try:
+        ranges = load_ranges(args.ranges) if args.ranges else ScenarioRanges()
+    except ValueError as e:
+        raise BadInput(str(e)) from None
+    if max(abs(v) for v in ranges.theta0) >= args.theta_max:
+        raise BadInput(
+            f"range 'theta0' {list(ranges.theta0)} reaches the divergence threshold "
+            f"--theta-max {args.theta_max} rad"
+        )
+    return ranges
+
+
 def _run_options(args: argparse.Namespace, spec: Any) -> dict[str, Any]:
     """The simulation settings shared by ``simulate`` and ``batch`` (``--u-max`` over the
     gains file's ``controller.u_max``)."""
@@ -571,17 +587,7 @@ def cmd_batch(args: argparse.Namespace) -> int:
     plot = _check_output(args.plot, "--plot", PLOT_FORMATS)
     spec = _load_spec(args)
 
-    from ._sampler import ScenarioRanges, load_ranges
-
-    try:
-        ranges = load_ranges(args.ranges) if args.ranges else ScenarioRanges()
-    except ValueError as e:
-        raise BadInput(str(e)) from None
-    if max(abs(v) for v in ranges.theta0) >= args.theta_max:
-        raise BadInput(
-            f"range 'theta0' {list(ranges.theta0)} reaches the divergence threshold "
-            f"--theta-max {args.theta_max} rad"
-        )
+    ranges = _load_ranges(args)
     ctrl, plant, dtype, label = _setup(args, spec)
 
     import json

@@ -322,8 +322,6 @@ def run(args: argparse.Namespace, cli) -> int:
         raise BadInput(f"--theta-max must be in (0, π/2) rad, got {args.theta_max}")
 
     from bsmc_jax._gains_file import GainsFile, GainsFileError, load_gains_file
-    from bsmc_jax._sampler import ScenarioRanges, load_ranges
-
     if args.init == "paper":
         spec = GainsFile()
     else:
@@ -331,15 +329,7 @@ def run(args: argparse.Namespace, cli) -> int:
             spec = load_gains_file(args.init)
         except GainsFileError as e:
             raise BadInput(f"--init: {e}") from None
-    try:
-        ranges = load_ranges(args.ranges) if args.ranges else ScenarioRanges()
-    except ValueError as e:
-        raise BadInput(str(e)) from None
-    if max(abs(v) for v in ranges.theta0) >= args.theta_max:
-        raise BadInput(
-            f"range 'theta0' {list(ranges.theta0)} reaches the divergence threshold "
-            f"--theta-max {args.theta_max} rad"
-        )
+    ranges = cli._load_ranges(args)
     objective = _parse_objective(args.objective, args.aggregate, BadInput)
 
     import numpy as np
