@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import datetime
 import math
+import os
 import platform
 import sys
 import time
@@ -322,6 +323,7 @@ def run(args: argparse.Namespace, cli) -> int:
         raise BadInput(f"--theta-max must be in (0, π/2) rad, got {args.theta_max}")
 
     from bsmc_jax._gains_file import GainsFile, GainsFileError, load_gains_file
+
     if args.init == "paper":
         spec = GainsFile()
     else:
@@ -391,6 +393,7 @@ def run(args: argparse.Namespace, cli) -> int:
         jax.config.update("jax_enable_x64", True)
     cli._enable_compilation_cache()
     import jax.numpy as jnp
+    import optax
 
     import bsmc_jax
     from bsmc_jax import BSMC, CartPoleParams, Gains
@@ -434,7 +437,7 @@ def run(args: argparse.Namespace, cli) -> int:
     }
     print(f"initial gains: objective {J0_train:.4g} (train), {J0_val:.4g} (validation)", flush=True)
 
-    show = sys.stderr.isatty() or bool(__import__("os").environ.get("BSMC_PROGRESS"))
+    show = sys.stderr.isatty() or bool(os.environ.get("BSMC_PROGRESS"))
     last_val: dict = {}
 
     def on_step(step: int, J: float, v: dict | None) -> None:
@@ -516,7 +519,7 @@ def run(args: argparse.Namespace, cli) -> int:
             "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
             "bsmc_jax": getattr(bsmc_jax, "__version__", "0.1.0"),
             "jax": jax.__version__,
-            "optax": __import__("optax").__version__,
+            "optax": optax.__version__,
             "machine": f"{platform.node()} {platform.machine()}, {jax.default_backend()}",
             "command": " ".join(["bsmc", *argv[1:]]) if argv else "bsmc tune",
             "seed": cfg.seed,
