@@ -1,8 +1,9 @@
-"""``bsmc tune``: tune the η/γ gains by gradient descent and write a SPEC §8 gains file.
+"""``bsmc tune``: tune the η/γ gains by gradient descent and write a gains file.
 
-The parser is added to ``bsmc``'s by :func:`add_parser`; :func:`run` executes the command.
-Errors in the user's input raise the CLI's ``BadInput`` (one line, exit status 2) before
-anything is written.
+A plug-in of the ``bsmc`` command (entry point ``tune`` in the ``bsmc.commands`` group, see
+``pyproject.toml``): :data:`COMMAND` adds its parser and runs it. It uses only ``bsmc_jax``'s
+public API, ``bsmc_jax.cli.common`` included. Errors in the user's input raise ``BadInput``
+(one line, exit status 2) before anything is written.
 """
 
 from __future__ import annotations
@@ -15,65 +16,78 @@ import platform
 import sys
 import time
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
+from bsmc_jax.cli import common as cli
+from bsmc_jax.cli.common import BadInput
+
 DEFAULT_OUT = "gains.json"
-_OBJECTIVE_KEYS = {
-    "theta": "w_theta",
-    "p": "w_p",
+_OTHER_OBJECTIVE_KEYS = {
     "energy": "w_energy",
     "tv": "w_tv",
     "overshoot": "w_overshoot",
     "div": "w_div",
-    "band_theta": "band_theta",
-    "band_p": "band_p",
     "tau_t": "tau_t",
     "tau_e": "tau_e",
 }
 
 
-def add_parser(sub, cli) -> None:
-    """Add the ``tune`` sub-command to ``bsmc``'s sub-parsers (``cli`` is ``bsmc_jax._cli``)."""
+def _output_states(S) -> list[str]:
+    return [S.state_names[o.state] for o in S.outputs]
+
+
+def add_parser(sub, S) -> None:
+    """Add the ``tune`` sub-command for system class ``S`` to ``bsmc``'s sub-parsers."""
     from .tuner import OPTIMIZERS, SCHEDULES, TuneConfig
 
-    d = TuneConfig()
+    d = TuneConfig.for_system(S.name)
     tun = sub.add_parser(
         "tune",
         help="tune the eta/gamma gains by gradient descent and write a gains file",
-        description="Tune the eight BSMC gains by gradient descent through the batched "
-        "simulation (SPEC §7) and write them as a gains file (SPEC §8). With no options: "
-        "start from Table 1, tune on the default scenario ranges, write gains.json.",
+        description=f"Tune the eight BSMC gains of the {S.title} by gradient descent through "
+        "the batched simulation and write them as a gains file (docs/gains_file.md). With no "
+        "options: start from the system's default gains (Table 1 for the cart-pendulum), tune "
+        "on its default scenario ranges, write gains.json.",
     )
+    cli.add_system_option(tun, S)
     c = tun.add_argument_group("controller")
-    c.add_argument("--init", default="paper", metavar="paper|FILE", help="start gains (paper)")
-    c.add_argument("--variant", choices=("paper", "exact"), help="law variant (paper)")
+    c.add_argument(
+        "--init", default="default", metavar="default|paper|FILE",
+        help="start gains: the system's defaults (paper = Table 1, the cart-pendulum's), or a file",
+    )  # fmt: skip
+    c.add_argument("--variant", choices=("paper", "exact"), help=f"law variant ({d.variant})")
     c.add_argument("--switching", choices=("tanh", "sat", "hard"), help="switching (tanh)")
-    c.add_argument("--epsilon", type=cli._finite("--epsilon"), help="boundary layer ε (0.01)")
-    c.add_argument("--u-max", type=cli._finite("--u-max"), help=f"actuator limit [N] ({d.u_max:g})")
+    c.add_argument("--epsilon", type=cli.finite("--epsilon"), help="boundary layer ε (0.01)")
+    c.add_argument(
+        "--u-max",
+        type=cli.finite("--u-max"),
+        help=f"actuator limit [{S.input_unit}] ({d.u_max:g})",
+    )
     c.add_argument(
         "--eta-bounds",
         nargs=2,
-        type=cli._finite("--eta-bounds"),
+        type=cli.finite("--eta-bounds"),
         metavar=("LO", "HI"),
         help=f"bounds of every η ({d.bounds.low[0]:g} {d.bounds.high[0]:g})",
     )
     c.add_argument(
         "--gamma-bounds",
         nargs=2,
-        type=cli._finite("--gamma-bounds"),
+        type=cli.finite("--gamma-bounds"),
         metavar=("LO", "HI"),
         help=f"bounds of every γ ({d.bounds.low[4]:g} {d.bounds.high[4]:g})",
     )
     s = tun.add_argument_group("scenarios")
     s.add_argument(
         "--train",
-        type=cli._positive_int("--train"),
+        type=cli.positive_int("--train"),
         default=d.n_train,
         help=f"training scenarios ({d.n_train})",
     )
     s.add_argument(
         "--val",
-        type=cli._positive_int("--val"),
+        type=cli.positive_int("--val"),
         default=d.n_val,
         help=f"validation scenarios, another seed ({d.n_val})",
     )
@@ -85,25 +99,20 @@ def add_parser(sub, cli) -> None:
     s.add_argument("--seed", type=int, default=d.seed, help="seed (0): train seed, +1 validation")
     s.add_argument("--ranges", metavar="FILE", help="sampling ranges (JSON); default ranges else")
     n = tun.add_argument_group("numerics")
-    n.add_argument("--T", type=cli._finite("--T"), default=d.T, help=f"horizon [s] ({d.T:g})")
-    n.add_argument("--dt", type=cli._finite("--dt"), default=d.dt, help=f"step [s] ({d.dt:g})")
+    n.add_argument("--T", type=cli.finite("--T"), default=d.T, help=f"horizon [s] ({d.T:g})")
+    n.add_argument("--dt", type=cli.finite("--dt"), default=d.dt, help=f"step [s] ({d.dt:g})")
     n.add_argument(
         "--mode", choices=("sampled", "continuous"), default=d.mode, help="law timing (sampled)"
     )
     n.add_argument(
         "--dtype", choices=("float64", "float32"), default="float64", help="precision (float64)"
     )
-    n.add_argument(
-        "--theta-max",
-        type=cli._finite("--theta-max"),
-        default=d.theta_max,
-        help="divergence |θ| [rad] (1.4)",
-    )
+    cli.add_bound_options(n, S)
     o = tun.add_argument_group("optimisation")
     o.add_argument("--steps", type=int, default=d.steps, help=f"gradient steps ({d.steps})")
     o.add_argument(
         "--lr",
-        type=cli._finite("--lr"),
+        type=cli.finite("--lr"),
         default=d.lr,
         help=f"learning rate, in the reparameterised gains ({d.lr:g})",
     )
@@ -120,7 +129,7 @@ def add_parser(sub, cli) -> None:
     )
     o.add_argument(
         "--clip",
-        type=cli._finite("--clip"),
+        type=cli.finite("--clip"),
         default=d.clip,
         help=f"gradient clipping by global norm, 0 for none ({d.clip:g})",
     )
@@ -128,10 +137,15 @@ def add_parser(sub, cli) -> None:
         "--objective",
         default="",
         metavar="K=V,...",
-        help="objective weights and settings: theta, p [1/s], energy [1/(N²s)], "
-        "tv [1/N], overshoot, div, band_theta, band_p, tau_t [s], tau_e "
-        "(defaults theta=1,p=1,energy=0.01,tv=0,overshoot=0,div=20,tau_t=0.5,"
-        "tau_e=0.05,band_theta=0.01,band_p=0.01)",
+        help="objective weights and settings: "
+        + ", ".join(f"{n} [1/s]" for n in _output_states(S))
+        + f", energy [1/({cli.energy_unit(S.input_unit)})], tv, overshoot, div, "
+        + ", ".join(f"band_{n}" for n in _output_states(S))
+        + ", tau_t [s], tau_e (defaults "
+        + ",".join(f"{n}=1" for n in _output_states(S))
+        + ",energy=0.01,tv=0,overshoot=0,div=20,tau_t=0.5,tau_e=0.05,"
+        + ",".join(f"band_{n}={o.band:g}" for n, o in zip(_output_states(S), S.outputs, strict=True))
+        + ")",
     )
     o.add_argument(
         "--aggregate",
@@ -147,13 +161,13 @@ def add_parser(sub, cli) -> None:
     )
     o.add_argument(
         "--restarts",
-        type=cli._positive_int("--restarts"),
+        type=cli.positive_int("--restarts"),
         default=d.restarts,
         help="perturbed starts run together; best on validation kept (1)",
     )
     o.add_argument(
         "--val-every",
-        type=cli._positive_int("--val-every"),
+        type=cli.positive_int("--val-every"),
         default=d.val_every,
         help=f"validate every K steps ({d.val_every})",
     )
@@ -173,7 +187,7 @@ def add_parser(sub, cli) -> None:
     r.add_argument("--checkpoint", metavar="DIR", help="save the tuner state here")
     r.add_argument(
         "--checkpoint-every",
-        type=cli._positive_int("--checkpoint-every"),
+        type=cli.positive_int("--checkpoint-every"),
         default=5,
         help="steps between checkpoints (5)",
     )
@@ -181,22 +195,32 @@ def add_parser(sub, cli) -> None:
     r.add_argument("--plot", metavar="FILE.png", help="cost and settling time against step")
 
 
-def _parse_objective(text: str, aggregate: str, BadInput) -> Any:
+def _parse_objective(text: str, aggregate: str, S) -> Any:
     from .objective import Objective
 
+    states = _output_states(S)
+    weights = [1.0] * len(states)
+    bands = [float(o.band) for o in S.outputs]
+    keys = [*states, *(f"band_{n}" for n in states), *_OTHER_OBJECTIVE_KEYS]
     kw: dict[str, Any] = {}
     for item in filter(None, (t.strip() for t in text.split(","))):
         key, sep, val = item.partition("=")
-        if not sep or key.strip() not in _OBJECTIVE_KEYS:
+        key = key.strip()
+        if not sep or key not in keys:
             raise BadInput(
-                f"--objective: unknown entry {item!r}; expected K=V with K one of "
-                f"{', '.join(_OBJECTIVE_KEYS)}"
+                f"--objective: unknown entry {item!r}; expected K=V with K one of {', '.join(keys)}"
             )
         try:
             v = float(val)
         except ValueError:
             raise BadInput(f"--objective {key}: not a number: {val!r}") from None
-        kw[_OBJECTIVE_KEYS[key.strip()]] = v
+        if key in states:
+            weights[states.index(key)] = v
+        elif key.startswith("band_"):
+            bands[states.index(key[5:])] = v
+        else:
+            kw[_OTHER_OBJECTIVE_KEYS[key]] = v
+    kw["w_outputs"], kw["bands"] = tuple(weights), tuple(bands)
     if aggregate == "mean":
         kw["aggregate"] = "mean"
     elif aggregate.startswith("cvar:"):
@@ -213,9 +237,9 @@ def _parse_objective(text: str, aggregate: str, BadInput) -> Any:
         raise BadInput(f"--objective: {e}") from None
 
 
-def _hard_metrics(ctrl, scenarios, plant, cfg, J: float) -> dict:
-    """The SPEC §6 metrics of a batch as ``bsmc batch`` computes them, plus the objective."""
-    from bsmc_jax._batch import simulate_batch, summarize
+def _hard_metrics(ctrl, scenarios, cfg, J: float) -> dict:
+    """The metrics of a batch as ``bsmc batch`` computes them, plus the objective."""
+    from bsmc_jax import simulate_batch, summarize
 
     res = simulate_batch(
         ctrl,
@@ -223,40 +247,43 @@ def _hard_metrics(ctrl, scenarios, plant, cfg, J: float) -> dict:
         T=cfg.T,
         dt=cfg.dt,
         mode=cfg.mode,
-        plant=plant,
-        u_max=cfg.u_max,
-        theta_max=cfg.theta_max,
-        bands=(cfg.objective.band_theta, cfg.objective.band_p),
+        plant=ctrl.system,
+        limits=cfg.limits,
+        bands=cfg.objective.bands,
     )
-    s = summarize(res, scenarios)
+    s = summarize(res, scenarios, system=ctrl.system)
     m = s["metrics"]
-    return {
+    out = {
         "objective": J,
         "n": s["n"],
         "success_rate": s["success_rate"],
         "n_diverged": s["n_diverged"],
-        "settling_time_theta_mean": m["pendulum.settling_time"]["mean"],
-        "settling_time_theta_p95": m["pendulum.settling_time"]["p95"],
-        "settling_time_p_mean": m["cart.settling_time"]["mean"],
-        "settling_time_p_p95": m["cart.settling_time"]["p95"],
+    }
+    S = ctrl.system
+    for o, n in zip(S.outputs, _output_states(S), strict=True):
+        out[f"settling_time_{n}_mean"] = m[f"{o.name}.settling_time"]["mean"]
+        out[f"settling_time_{n}_p95"] = m[f"{o.name}.settling_time"]["p95"]
+    out |= {
         "energy_mean": m["input.energy"]["mean"],
         "max_abs_u_max": m["input.max_abs_u"]["max"],
         "total_variation_mean": m["input.total_variation"]["mean"],
     }
+    return out
 
 
-def _table(before: dict, after: dict) -> str:
-    rows = [
-        ("objective J", "objective"),
-        ("success rate", "success_rate"),
-        ("diverged", "n_diverged"),
-        ("settling θ mean [s]", "settling_time_theta_mean"),
-        ("settling θ p95 [s]", "settling_time_theta_p95"),
-        ("settling p mean [s]", "settling_time_p_mean"),
-        ("settling p p95 [s]", "settling_time_p_p95"),
-        ("energy mean [N²·s]", "energy_mean"),
-        ("max |u| [N]", "max_abs_u_max"),
-        ("total variation u mean [N]", "total_variation_mean"),
+def _table(before: dict, after: dict, S) -> str:
+    rows = [("objective J", "objective"), ("success rate", "success_rate"), ("diverged", "n_diverged")]
+    for n, o in zip(_output_states(S), S.outputs, strict=True):
+        sym = cli.symbol(o.label)
+        rows += [
+            (f"settling {sym} mean [s]", f"settling_time_{n}_mean"),
+            (f"settling {sym} p95 [s]", f"settling_time_{n}_p95"),
+        ]
+    u = S.input_unit
+    rows += [
+        (f"energy mean [{cli.energy_unit(u)}]", "energy_mean"),
+        (f"max |u| [{u}]", "max_abs_u_max"),
+        (f"total variation u mean [{u}]", "total_variation_mean"),
     ]
 
     def f(v):
@@ -272,7 +299,7 @@ def _table(before: dict, after: dict) -> str:
     return "\n".join(lines)
 
 
-def _plot_bytes(hist, fmt: str) -> bytes:
+def _plot_bytes(hist, fmt: str, S) -> bytes:
     import io
 
     import matplotlib
@@ -287,8 +314,9 @@ def _plot_bytes(hist, fmt: str) -> bytes:
     a1.set_yscale("log")
     a1.legend()
     a1.grid(alpha=0.3)
-    a2.plot(hist.val_step, hist.val_settling_theta, "o-", ms=3, label="θ")
-    a2.plot(hist.val_step, hist.val_settling_p, "s-", ms=3, label="p")
+    for k, (o, marker) in enumerate(zip(S.outputs, "os^v", strict=False)):
+        ys = [v[k] for v in hist.val_settling]
+        a2.plot(hist.val_step, ys, f"{marker}-", ms=3, label=cli.symbol(o.label))
     a2.set_ylabel("hard settling time [s]\n(validation mean, settled runs)")
     a2.set_xlabel("gradient step")
     a2.legend()
@@ -301,12 +329,11 @@ def _plot_bytes(hist, fmt: str) -> bytes:
     return buf.getvalue()
 
 
-def run(args: argparse.Namespace, cli) -> int:
-    """Execute ``bsmc tune``; ``cli`` is ``bsmc_jax._cli`` (for BadInput and helpers)."""
-    BadInput = cli.BadInput
+def run(args: argparse.Namespace, S) -> int:
+    """Execute ``bsmc tune`` for system class ``S``."""
     argv = list(sys.argv)
-    out = cli._check_output(args.out, "--out", (".json",))
-    plot = cli._check_output(args.plot, "--plot", cli.PLOT_FORMATS)
+    out = cli.check_output(args.out, "--out", (".json",))
+    plot = cli.check_output(args.plot, "--plot", cli.PLOT_FORMATS)
     if args.steps <= 0:
         raise BadInput(f"--steps must be > 0, got {args.steps}")
     if args.resume and not args.checkpoint:
@@ -319,20 +346,28 @@ def run(args: argparse.Namespace, cli) -> int:
             raise BadInput(f"--checkpoint {ck}: no tuner checkpoint to resume from")
         if not ck.exists() and not ck.parent.is_dir():
             raise BadInput(f"--checkpoint {ck}: folder {ck.parent} does not exist")
-    if not 0 < args.theta_max < math.pi / 2:
-        raise BadInput(f"--theta-max must be in (0, π/2) rad, got {args.theta_max}")
+    cli.check_limits_args(args, S)
 
-    from bsmc_jax._gains_file import GainsFile, GainsFileError, load_gains_file
+    from bsmc_jax import GainsFile, GainsFileError, load_gains_file
 
-    if args.init == "paper":
+    if args.init == "default":
+        spec = GainsFile.for_system(S())
+    elif args.init == "paper":
+        if S.name != "cart-pole":
+            raise BadInput(f"--init paper: Table 1 is the cart-pendulum's, not the {S.name}'s")
         spec = GainsFile()
     else:
         try:
             spec = load_gains_file(args.init)
         except GainsFileError as e:
             raise BadInput(f"--init: {e}") from None
-    ranges = cli._load_ranges(args)
-    objective = _parse_objective(args.objective, args.aggregate, BadInput)
+        if spec.system != S.name:
+            raise BadInput(
+                f"--init: gains file {args.init} is for the {spec.system} system, not "
+                f"{S.name} (add --system {spec.system})"
+            )
+    ranges = cli.load_ranges(args, S)
+    objective = _parse_objective(args.objective, args.aggregate, S)
 
     import numpy as np
 
@@ -348,13 +383,16 @@ def run(args: argparse.Namespace, cli) -> int:
         args.u_max
         if args.u_max is not None
         else (
-            spec.u_max if args.init != "paper" and math.isfinite(spec.u_max) else TuneConfig.u_max
+            spec.u_max
+            if args.init not in ("paper", "default") and math.isfinite(spec.u_max)
+            else S.tune_u_max
         )
     )
     if u_max <= 0:
         raise BadInput(f"--u-max must be > 0, got {u_max}")
     try:
         cfg = TuneConfig(
+            system=S.name,
             objective=objective,
             ranges=ranges,
             bounds=Bounds(low=tuple(lo), high=tuple(hi)),
@@ -379,7 +417,7 @@ def run(args: argparse.Namespace, cli) -> int:
             val_every=args.val_every,
             patience=args.patience,
             u_max=u_max,
-            theta_max=args.theta_max,
+            bounds_state=tuple(cli.bounds_of(args, S).items()),
         )
         if args.resume:
             check_checkpoint(args.checkpoint, cfg)
@@ -391,29 +429,22 @@ def run(args: argparse.Namespace, cli) -> int:
 
     if args.dtype == "float64":
         jax.config.update("jax_enable_x64", True)
-    cli._enable_compilation_cache()
+    cli.enable_compilation_cache()
     import jax.numpy as jnp
     import optax
 
     import bsmc_jax
-    from bsmc_jax import BSMC, CartPoleParams, Gains
-    from bsmc_jax._gains_file import save_gains_file
+    from bsmc_jax import save_gains_file
 
     from .tuner import Tuner, from_gains, tune
+    from .tuner import controller as make_controller
 
     dtype = jnp.dtype(args.dtype)
     t_start = time.perf_counter()
     tuner = Tuner(cfg, dtype)
-    plant = jax.tree.map(lambda v: jnp.asarray(v, dtype), CartPoleParams())
 
     def controller(theta):
-        theta = jnp.asarray(theta, dtype)
-        return BSMC(
-            gains=Gains(eta=theta[:4], gamma=theta[4:]),
-            epsilon=jnp.asarray(cfg.epsilon, dtype),
-            variant=cfg.variant,
-            switching=cfg.switching,
-        )
+        return make_controller(jnp.asarray(theta, dtype), cfg)
 
     def costs(theta) -> tuple[float, float]:
         """The objective of gains ``theta`` on the training and the validation batch."""
@@ -432,8 +463,8 @@ def run(args: argparse.Namespace, cli) -> int:
     )
     J0_train, J0_val = costs(theta0)
     initial = {
-        "train": _hard_metrics(controller(theta0), tuner.train, plant, cfg, J0_train),
-        "validation": _hard_metrics(controller(theta0), tuner.val, plant, cfg, J0_val),
+        "train": _hard_metrics(controller(theta0), tuner.train, cfg, J0_train),
+        "validation": _hard_metrics(controller(theta0), tuner.val, cfg, J0_val),
     }
     print(f"initial gains: objective {J0_train:.4g} (train), {J0_val:.4g} (validation)", flush=True)
 
@@ -448,8 +479,11 @@ def run(args: argparse.Namespace, cli) -> int:
         el = time.perf_counter() - t_start
         bar = "#" * int(24 * step / cfg.steps)
         val = (
-            f" | val {last_val['cost']:.4g}, Ts θ {last_val['settling_theta_mean']:.3g} s, "
-            f"Ts p {last_val['settling_p_mean']:.3g} s"
+            f" | val {last_val['cost']:.4g}, "
+            + ", ".join(
+                f"Ts {cli.symbol(o.label)} {ts:.3g} s"
+                for o, ts in zip(S.outputs, last_val["settling_mean"], strict=True)
+            )
             if last_val
             else ""
         )
@@ -489,8 +523,8 @@ def run(args: argparse.Namespace, cli) -> int:
     J_train, J_val = costs(theta)
     tuned = controller(theta)
     final = {
-        "train": _hard_metrics(tuned, tuner.train, plant, cfg, J_train),
-        "validation": _hard_metrics(tuned, tuner.val, plant, cfg, J_val),
+        "train": _hard_metrics(tuned, tuner.train, cfg, J_train),
+        "validation": _hard_metrics(tuned, tuner.val, cfg, J_val),
     }
     hist = result.history
     target = result.best_val_cost
@@ -508,8 +542,8 @@ def run(args: argparse.Namespace, cli) -> int:
         switching=cfg.switching,
         epsilon=cfg.epsilon,
         u_max=cfg.u_max,
-        plant=CartPoleParams(),
-        objective=cfg.objective.to_json() | {"aggregate": cfg.objective.aggregate_label},
+        plant=S(),
+        objective=cfg.objective.to_json(S) | {"aggregate": cfg.objective.aggregate_label},
         metrics={
             "initial": initial,
             "train": final["train"],
@@ -540,18 +574,18 @@ def run(args: argparse.Namespace, cli) -> int:
                 "mode": cfg.mode,
                 "dtype": args.dtype,
                 "u_max": cfg.u_max,
-                "theta_max": cfg.theta_max,
+                "bounds": dict(cfg.bounds_state or ()),
             },
             "history": hist._asdict(),
         },
     )
     save_gains_file(out, contents)
     if plot is not None:
-        from bsmc_jax._io import atomic_write_bytes
+        from bsmc_jax import atomic_write_bytes
 
-        atomic_write_bytes(plot, _plot_bytes(hist, plot.suffix[1:].lower()))
+        atomic_write_bytes(plot, _plot_bytes(hist, plot.suffix[1:].lower(), S))
 
-    print(_table(initial["validation"], final["validation"]))
+    print(_table(initial["validation"], final["validation"], S))
     g = result.gains
     print(f"tuned η = {np.round(g.eta, 4).tolist()}, γ = {np.round(g.gamma, 5).tolist()}")
     drop = 100 * (J0_val - J_val) / J0_val if J0_val else math.nan
@@ -571,3 +605,7 @@ def run(args: argparse.Namespace, cli) -> int:
         )
         return 1
     return 0
+
+
+#: The plug-in object that ``bsmc`` loads (entry point ``tune``).
+COMMAND = SimpleNamespace(name="tune", add_parser=add_parser, run=run)

@@ -1,4 +1,5 @@
-"""Gradient-descent tuning of the eight BSMC gains through the batched simulation (SPEC §7).
+"""Gradient-descent tuning of the eight BSMC gains through the batched simulation, for any
+system.
 
 One jitted step: sample (or reuse) the training scenarios, evaluate the objective and its
 gradient with respect to unconstrained parameters ``z`` (reverse mode with ``jax.checkpoint``
@@ -25,10 +26,18 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from bsmc_jax import BSMC, CartPoleParams, Gains, sample_scenarios
-from bsmc_jax._io import atomic_write_bytes
-from bsmc_jax._sampler import ScenarioRanges
-from bsmc_jax._simulate import Features, num_steps
+from bsmc_jax import (
+    BSMC,
+    Features,
+    Gains,
+    Limits,
+    ScenarioRanges,
+    atomic_write_bytes,
+    get_system,
+    num_steps,
+    sample_scenarios,
+    system_class,
+)
 
 from .objective import Objective, ScenarioCost, aggregate, scenario_cost
 
@@ -115,9 +124,12 @@ def from_gains(theta: np.ndarray, bounds: Bounds) -> np.ndarray:
 class TuneConfig:
     """Everything that defines a tuning run (and must match on ``--resume``).
 
-    The defaults are those of ``bsmc tune``: about five minutes on a 2-core CPU.
+    The defaults are those of ``bsmc tune`` for the cart-pendulum: about two minutes on a
+    2-core CPU. ``system`` names the plant; ``objective`` and ``ranges`` must be that
+    system's (:meth:`for_system` builds a configuration with its defaults).
     """
 
+    system: str = "cart-pole"
     objective: Objective = dataclasses.field(default_factory=Objective)
     ranges: ScenarioRanges = dataclasses.field(default_factory=ScenarioRanges)
     bounds: Bounds = dataclasses.field(default_factory=Bounds)
@@ -143,9 +155,35 @@ class TuneConfig:
     val_every: int = 5
     patience: int = 0
     u_max: float = 30.0
-    theta_max: float = 1.4
+    bounds_state: tuple[tuple[str, float], ...] | None = None
+
+    @classmethod
+    def for_system(cls, system: str, **kwargs) -> TuneConfig:
+        """A configuration with ``system``'s default objective, ranges, gains and variant."""
+        sc = system_class(system)
+        kwargs.setdefault("objective", Objective.for_system(sc))
+        kwargs.setdefault("ranges", ScenarioRanges(sc))
+        kwargs.setdefault("init", tuple(sc.default_eta) + tuple(sc.default_gamma))
+        kwargs.setdefault("variant", sc.default_variant)
+        kwargs.setdefault("u_max", sc.tune_u_max)
+        return cls(system=system, **kwargs)
+
+    @property
+    def limits(self) -> Limits:
+        return Limits(
+            u_max=self.u_max,
+            bounds=None if self.bounds_state is None else dict(self.bounds_state),
+        )
 
     def __post_init__(self) -> None:
+        try:
+            sc = system_class(self.system)
+        except ValueError as e:
+            raise TuneError(str(e)) from None
+        if self.ranges.system is not sc:
+            raise TuneError(f"the ranges are {self.ranges.system.name}'s, not {self.system}'s")
+        if len(self.objective.w_outputs) != len(sc.outputs):
+            raise TuneError(f"the objective needs one weight per output of {self.system}")
         def positive_int(name):
             v = getattr(self, name)
             if not isinstance(v, int) or v < 1:
@@ -180,11 +218,12 @@ class TuneConfig:
 
     def to_json(self) -> dict:
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
-        d["objective"] = self.objective.to_json()
         d["ranges"] = self.ranges.to_json()
         d["bounds"] = self.bounds.to_json()
         d["init"] = list(self.init)
         d["u_max"] = None if math.isinf(self.u_max) else self.u_max
+        d["objective"] = self.objective.to_json(system_class(self.system))
+        d["bounds_state"] = None if self.bounds_state is None else dict(self.bounds_state)
         return d
 
     @property
@@ -194,12 +233,14 @@ class TuneConfig:
 
 
 class History(NamedTuple):
+    """Per step: training cost; per validation: cost and the mean hard settling time of each
+    output (settled runs; one list per validation)."""
+
     step: list
     train_cost: list
     val_step: list
     val_cost: list
-    val_settling_theta: list
-    val_settling_p: list
+    val_settling: list
 
 
 class TuneResult(NamedTuple):
@@ -211,10 +252,14 @@ class TuneResult(NamedTuple):
     best_val_cost: float
 
 
-def _controller(theta: jax.Array, cfg: TuneConfig) -> BSMC:
+def controller(theta: jax.Array, cfg: TuneConfig) -> BSMC:
+    """The controller of gains ``theta`` (8,) on ``cfg``'s system, in ``theta``'s dtype."""
+    theta = jnp.asarray(theta)
+    system = jax.tree.map(lambda v: jnp.asarray(v, theta.dtype), get_system(cfg.system))
     return BSMC(
         gains=Gains(eta=theta[:4], gamma=theta[4:]),
         epsilon=jnp.asarray(cfg.epsilon, theta.dtype),
+        system=system,
         variant=cfg.variant,
         switching=cfg.switching,
     )
@@ -222,10 +267,9 @@ def _controller(theta: jax.Array, cfg: TuneConfig) -> BSMC:
 
 def batch_parts(theta: jax.Array, scenarios, cfg: TuneConfig) -> ScenarioCost:
     """Per-scenario objective parts for gains ``theta`` (8,), vmapped over ``scenarios``."""
-    ctrl = _controller(theta, cfg)
-    dtype = theta.dtype
-    plant = jax.tree.map(lambda v: jnp.asarray(v, dtype), CartPoleParams())
-    limits = (cfg.u_max, cfg.theta_max, 50.0, 1e-3)
+    ctrl = controller(theta, cfg)
+    plant = ctrl.system
+    limits = cfg.limits
     n = num_steps(cfg.T, cfg.dt)
 
     def one(s):
@@ -246,8 +290,7 @@ def batch_parts(theta: jax.Array, scenarios, cfg: TuneConfig) -> ScenarioCost:
 
 def _has_noise(r: ScenarioRanges) -> bool:
     return any(
-        max(abs(a), abs(b)) > 0
-        for a, b in (r.noise_p, r.noise_p_dot, r.noise_theta, r.noise_theta_dot)
+        max(abs(a), abs(b)) > 0 for k, (a, b) in r.values.items() if k.startswith("noise_")
     )
 
 
@@ -389,7 +432,7 @@ def tune(
     ck = Path(checkpoint) if checkpoint is not None else None
     state = tuner.init_state()
     best = {"cost": math.inf, "z": np.asarray(state.z[0]), "step": 0, "since": 0}
-    hist = History([], [], [], [], [], [])
+    hist = History([], [], [], [], [])
     if resume:
         if ck is None:
             raise TuneError("--resume needs --checkpoint DIR")
@@ -399,18 +442,14 @@ def tune(
         J, parts = tuner.evaluate(state.z, tuner.val)
         J = np.asarray(J)
         k = int(np.nanargmin(np.where(np.isfinite(J), J, np.inf))) if np.any(np.isfinite(J)) else 0
-        st = np.asarray(parts.settling_theta[k])
-        sp = np.asarray(parts.settling_p[k])
-        v = {
-            "cost": float(J[k]),
-            "start": k,
-            "settling_theta_mean": float(np.nanmean(st)) if np.any(np.isfinite(st)) else math.nan,
-            "settling_p_mean": float(np.nanmean(sp)) if np.any(np.isfinite(sp)) else math.nan,
-        }
+        means = []
+        for ts in parts.settling:
+            ts = np.asarray(ts[k])
+            means.append(float(np.nanmean(ts)) if np.any(np.isfinite(ts)) else math.nan)
+        v = {"cost": float(J[k]), "start": k, "settling_mean": means}
         hist.val_step.append(step)
         hist.val_cost.append(v["cost"])
-        hist.val_settling_theta.append(v["settling_theta_mean"])
-        hist.val_settling_p.append(v["settling_p_mean"])
+        hist.val_settling.append(means)
         if math.isfinite(v["cost"]) and v["cost"] < best["cost"]:
             best.update(cost=v["cost"], z=np.asarray(state.z[k]), step=step, since=0)
         else:

@@ -1,4 +1,4 @@
-"""One simulation case: initial state, disturbance force and plant errors (SPEC §4)."""
+"""One simulation case: initial state, disturbance force, plant errors, noise."""
 
 from __future__ import annotations
 
@@ -10,9 +10,6 @@ import numpy as np
 from jax import Array
 from jax.typing import ArrayLike
 
-from ._plant import CartPoleParams
-
-DISTURBANCE_PRESETS = ("paper", "none")
 
 #: Number of sinusoids in each of δ2(t) and δ4(t).
 N_DELTA_TERMS = 2
@@ -27,44 +24,40 @@ def _zeros(n: int):
 class Scenario:
     """A single scenario; a batch is the same pytree with a leading axis on every leaf.
 
-    The disturbance force on the cart is ``A cos(ω t + φ)`` for ``t_on ≤ t ≤ t_off`` plus a
-    constant ``bias``. Plant errors scale the true plant's ``M``, ``m``, ``l`` and add
-    friction; the controller does not know them. The default is the paper's test:
-    ``θ0 = 0.5 rad``, ``0.3 cos t`` on ``[20, 30] s``, nominal plant.
+    The disturbance on the actuated coordinate (a force [N] or a torque [N·m], the unit of the
+    system's input) is ``A cos(ω t + φ)`` for ``t_on ≤ t ≤ t_off`` plus a constant ``bias``.
+    Plant errors (``errors``, named by the system, e.g. ``{"M_scale": 1.1, "b_c": 0.05}`` for
+    the cart-pendulum; a missing name is neutral) change the true plant; the controller does
+    not know them. A system's default scenario comes from
+    :meth:`~bsmc_jax.Scenario.default_for`.
 
     Attributes:
-        x0: initial state ``(p0, ṗ0, θ0, θ̇0)`` [m, m/s, rad, rad/s], shape ``(4,)``.
-        amplitude: ``A`` [N].
+        x0: initial state in the system's state order, shape ``(4,)``.
+        amplitude: ``A`` [input unit].
         omega: ``ω`` [rad/s].
         phase: ``φ`` [rad].
         t_on: start of the force window [s].
         t_off: end of the force window [s].
-        bias: constant force on the cart [N], always on.
-        M_scale, m_scale, l_scale: true/nominal ratios of cart mass, rod mass, half-length.
-        b_c: viscous cart friction of the true plant [N·s/m].
-        b_p: viscous pivot friction of the true plant [N·m·s/rad].
+        bias: constant disturbance [input unit], always on.
+        errors: plant-parameter errors by name (the system's ``errors``).
         delta2_amp, delta2_omega, delta2_phase: ``δ2(t) = Σ a_i sin(ω_i t + φ_i)``, the
             unmatched term added to ``ẏ2`` [m/s²], shape ``(N_DELTA_TERMS,)`` each.
         delta4_amp, delta4_omega, delta4_phase: ``δ4(t)``, the matched term added to
-            ``θ̇2 = θ̈`` [rad/s²].
-        noise_std: standard deviation of Gaussian measurement noise on ``(p, ṗ, θ, θ̇)`` as
-            seen by the controller, shape ``(4,)``; the plant is not affected.
+            ``ż2`` [rad/s²].
+        noise_std: standard deviation of Gaussian measurement noise on each state as seen
+            by the controller, shape ``(4,)``; the plant is not affected.
         key: raw PRNG key data (``jax.random.key_data``) for this scenario's noise, shape
             ``(2,)`` uint32.
     """
 
-    x0: ArrayLike = dataclasses.field(default_factory=lambda: np.array([0.0, 0.0, 0.5, 0.0]))
+    x0: ArrayLike = None
     amplitude: ArrayLike = 0.3
     omega: ArrayLike = 1.0
     phase: ArrayLike = 0.0
     t_on: ArrayLike = 20.0
     t_off: ArrayLike = 30.0
     bias: ArrayLike = 0.0
-    M_scale: ArrayLike = 1.0
-    m_scale: ArrayLike = 1.0
-    l_scale: ArrayLike = 1.0
-    b_c: ArrayLike = 0.0
-    b_p: ArrayLike = 0.0
+    errors: dict[str, ArrayLike] = dataclasses.field(default_factory=dict)
     delta2_amp: ArrayLike = _zeros(N_DELTA_TERMS)
     delta2_omega: ArrayLike = _zeros(N_DELTA_TERMS)
     delta2_phase: ArrayLike = _zeros(N_DELTA_TERMS)
@@ -74,14 +67,21 @@ class Scenario:
     noise_std: ArrayLike = _zeros(4)
     key: ArrayLike = dataclasses.field(default_factory=lambda: np.zeros(2, np.uint32))
 
+    @classmethod
+    def default_for(cls, system, disturbance: str | None = None, **overrides) -> Scenario:
+        """``system``'s default scenario (initial state and disturbance preset)."""
+        kw = system.default_scenario_kwargs(disturbance)
+        kw.update(overrides)
+        return cls(**kw)
+
     def force(self, t: ArrayLike) -> Array:
-        """Disturbance force on the cart at time ``t`` [N]."""
+        """Disturbance on the actuated coordinate at time ``t``."""
         on = (t >= self.t_on) & (t <= self.t_off)
         wave = self.amplitude * jnp.cos(self.omega * t + self.phase)
         return jnp.where(on, wave, jnp.zeros_like(wave)) + self.bias
 
     def deltas(self, t: ArrayLike) -> tuple[Array, Array]:
-        """``(δ2(t), δ4(t))``: the regular-form perturbations of SPEC §4 at time ``t``."""
+        """``(δ2(t), δ4(t))``: the regular-form perturbations at time ``t``."""
 
         def series(a, w, ph):
             return jnp.sum(jnp.asarray(a) * jnp.sin(jnp.asarray(w) * t + jnp.asarray(ph)))
@@ -127,24 +127,6 @@ class Scenario:
         k = jax.random.fold_in(jax.random.wrap_key_data(jnp.asarray(self.key, jnp.uint32)), step)
         return jnp.asarray(self.noise_std, dtype) * jax.random.normal(k, (4,), dtype)
 
-    def plant(self, nominal: CartPoleParams) -> CartPoleParams:
-        """The true plant of this scenario."""
-        return nominal.perturbed(self.M_scale, self.m_scale, self.l_scale, self.b_c, self.b_p)
-
-
-def paper_scenario(
-    theta0: float = 0.5,
-    p0: float = 0.0,
-    p_dot0: float = 0.0,
-    theta_dot0: float = 0.0,
-    disturbance: str = "paper",
-) -> Scenario:
-    """The paper's test case, or the same start with no disturbance (``disturbance="none"``)."""
-    if disturbance not in DISTURBANCE_PRESETS:
-        raise ValueError(
-            f"unknown disturbance preset {disturbance!r}; expected one of {DISTURBANCE_PRESETS}"
-        )
-    x0 = np.array([p0, p_dot0, theta0, theta_dot0], dtype=np.float64)
-    if disturbance == "none":
-        return Scenario(x0=x0, amplitude=0.0, t_on=np.inf, t_off=np.inf)
-    return Scenario(x0=x0)
+    def plant(self, nominal):
+        """The true plant of this scenario: ``nominal`` (a System) with its errors applied."""
+        return nominal.perturbed(self.errors)

@@ -1,8 +1,11 @@
-"""The paper's test, reproduced and compared: Figs 2–5 and Table 2 (issue 5).
+"""``bsmc reproduce``: the paper's test, reproduced and compared (Figs 2–5 and Table 2).
+
+A study of the cart-pendulum only (the paper's system); it lives with the command line, not in
+the core library.
 
 The paper's case: ``θ0 = 0.5 rad``, everything else 0, ``0.3 cos t`` N on ``[20, 30] s``,
 ``T = 40 s``. Controllers: BSMC with Table 1 gains, BSMC with tuned gains (a gains file),
-LQR and conventional SMC (:mod:`bsmc_jax._baselines`). Each is simulated with
+LQR and conventional SMC (:mod:`bsmc_jax.control.baselines`). Each is simulated with
 :func:`simulate` and measured with :func:`trajectory_metrics` (the numbers ``bsmc simulate``
 prints for the same run). The paper's comparison controller (Chen & Huang 2012, its [15])
 is not available and is not invented; the paper's own BSMC column is quoted beside ours.
@@ -19,7 +22,9 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from ._io import atomic_write_bytes
+from ..io.files import atomic_write_bytes
+from . import common
+from .common import BadInput
 
 #: Table 2 of the paper, its BSMC columns (pendulum, cart), as printed.
 PAPER_TABLE2_BSMC = {
@@ -53,9 +58,9 @@ class Run(NamedTuple):
 
 def controllers(names, tuned_spec=None) -> dict[str, tuple[Any, float]]:
     """``name -> (controller, u_max)`` in float64-ready form (arrays follow the state)."""
-    from ._baselines import LQR, SMC
-    from ._controller import BSMC
-    from ._gains import Gains
+    from ..control.baselines import LQR, SMC
+    from ..control.bsmc import BSMC
+    from ..control.gains import Gains
 
     out = {}
     for name in names:
@@ -82,9 +87,9 @@ def controllers(names, tuned_spec=None) -> dict[str, tuple[Any, float]]:
 
 
 def run_all(names, tuned_spec=None, *, theta0=0.5, T=40.0, dt=1e-3) -> list[Run]:
-    from ._metrics import trajectory_metrics
-    from ._scenario import paper_scenario
-    from ._simulate import simulate
+    from ..metrics.signal import trajectory_metrics
+    from ..sim.loop import simulate
+    from ..systems.cart_pole import paper_scenario
 
     scen = paper_scenario(theta0)
     runs = []
@@ -105,10 +110,10 @@ def table_rows(runs: list[Run]) -> list[tuple[str, list[float]]]:
         ("Settling time [s]", "settling_time"),
     ):
         rows.append((f"{label} (pendulum θ [rad])", label, "pendulum", key))
-        rows.append((f"{label} (cart p [m])", label, "cart", key))
+        rows.append((f"{label} (cart p [m])", label, "cart", key))  # the paper's outputs
     out = []
     for full, label, part, key in rows:
-        vals = [float(getattr(getattr(r.metrics, part), key)) for r in runs]
+        vals = [float(getattr(r.metrics[part], key)) for r in runs]
         paper = PAPER_TABLE2_BSMC[label][0 if part == "pendulum" else 1]
         out.append((full, vals, paper))
     for full, key in (
@@ -239,11 +244,11 @@ def _figures(runs: list[Run], disturbance: tuple[float, float]) -> dict[str, byt
 NOTE = (
     "Our columns: simulated with RK4 at the stated step, sampled mode, the paper's case "
     "(θ0 = 0.5 rad, 0.3 cos t N on [20, 30] s), transient window [0, 20) s, metrics by "
-    "SPEC §6 (bands 0.01 rad / 0.01 m). The paper's column is its Table 2 as printed (OCR). "
-    "The paper does not state how it measures rise, peak and settling times or which band "
-    "it uses, its printed cart undershoot is positive although an undershoot is signed, and "
-    "its model has the sign typo corrected in SPEC §1; the numbers are therefore not "
-    "expected to agree closely. Chen & Huang's controller (the paper's comparison) is not "
+    "docs/model_and_law.md (bands 0.01 rad / 0.01 m). The paper's column is its Table 2 as "
+    "printed (OCR). The paper does not state how it measures rise, peak and settling times or "
+    "which band it uses, its printed cart undershoot is positive although an undershoot is "
+    "signed, and its model has a sign typo (corrected here); the numbers are therefore not "
+    "expected to agree closely (see docs/paper_fidelity.md). Chen & Huang's controller (the paper's comparison) is not "
     "available and is not reproduced."
 )
 
@@ -270,3 +275,87 @@ def reproduce(
         atomic_write_bytes(outdir / name, data)
         written[name] = outdir / name
     return written
+
+
+def add_parser(sub: Any, system_cls: Any) -> None:
+    rep = sub.add_parser(
+        "reproduce",
+        help="the paper's test for BSMC (Table 1 and tuned gains), LQR and SMC: Figs 2-5, Table 2",
+        description="Simulate the paper's test (cart-pendulum, theta0 = 0.5 rad, 0.3 cos t N on "
+        "[20, 30] s) for each controller and write Figs 2-5 (PNG) and Table 2 (Markdown and CSV) "
+        "into --outdir. Without --gains the tuned gains come from `bsmc tune` with its defaults "
+        "(written to OUTDIR/tuned_gains.json).",
+    )
+    rep.add_argument(
+        "--system",
+        choices=["cart-pole"],
+        default="cart-pole",
+        help="the paper's system (cart-pole only)",
+    )
+    rep.add_argument("--outdir", required=True, metavar="DIR", help="folder for the outputs")
+    rep.add_argument("--gains", metavar="FILE", help="tuned gains file (default: tune now)")
+    rep.add_argument(
+        "--controllers",
+        default="bsmc_table1,bsmc_tuned,lqr,smc",
+        help="comma-separated: bsmc_table1, bsmc_tuned, lqr, smc (all)",
+    )
+    rep.add_argument("--theta0", type=common.finite("--theta0"), default=0.5, help="rod angle [rad]")
+    rep.add_argument("--T", type=common.finite("--T"), default=40.0, help="horizon [s] (40)")
+    rep.add_argument("--dt", type=common.finite("--dt"), default=1e-3, help="RK4 step [s] (0.001)")
+
+
+def run(args: Any, system_cls: Any) -> int:
+    names = [c.strip() for c in args.controllers.split(",") if c.strip()]
+    for c in names:
+        if c not in CONTROLLER_NAMES:
+            raise BadInput(
+                f"--controllers: unknown controller {c!r}; expected {', '.join(CONTROLLER_NAMES)}"
+            )
+    if not names:
+        raise BadInput("--controllers: no controller given")
+    outdir = Path(args.outdir)
+    if outdir.exists() and not outdir.is_dir():
+        raise BadInput(f"--outdir {outdir}: not a folder")
+    parent = outdir if outdir.exists() else outdir.parent
+    if not parent.is_dir():
+        raise BadInput(f"--outdir {outdir}: folder {parent} does not exist")
+    if not os.access(parent, os.W_OK):
+        raise BadInput(f"--outdir {outdir}: folder {parent} is not writable")
+    from ..sim.loop import num_steps
+
+    try:
+        num_steps(args.T, args.dt)
+    except ValueError as e:
+        raise BadInput(str(e)) from None
+    if not abs(args.theta0) < 1.4:
+        raise BadInput(f"--theta0 {args.theta0}: must satisfy |theta0| < 1.4 rad")
+    spec = None
+    from ..io.gains_file import GainsFileError, load_gains_file
+
+    if "bsmc_tuned" in names and args.gains:
+        try:
+            spec = load_gains_file(args.gains)
+        except GainsFileError as e:
+            raise BadInput(str(e)) from None
+        if spec.system != "cart-pole":
+            raise BadInput(f"gains file {args.gains} is for {spec.system}, not the cart-pole")
+    outdir.mkdir(exist_ok=True)
+    if "bsmc_tuned" in names and spec is None:
+        from .main import main
+
+        tuned = outdir / "tuned_gains.json"
+        print(f"no --gains: tuning with the defaults of `bsmc tune`, writing {tuned}")
+        rc = main(["tune", "--out", str(tuned)])
+        if rc != 0:
+            return rc
+        spec = load_gains_file(tuned)
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    common.enable_compilation_cache()
+
+    written = reproduce(outdir, names, spec, theta0=args.theta0, T=args.T, dt=args.dt)
+    print((outdir / "table2.md").read_text())
+    for p in written.values():
+        print(f"wrote {p}")
+    return 0

@@ -1,4 +1,4 @@
-"""The backstepping sliding-mode control law (SPEC §3; paper eqs. 7–26 and 30–37)."""
+"""The backstepping sliding-mode control law (paper eqs. 7–26 and 30–37), for any ``System``."""
 
 from __future__ import annotations
 
@@ -11,8 +11,9 @@ import jax.numpy as jnp
 from jax import Array
 from jax.typing import ArrayLike
 
-from ._gains import Gains
-from ._regular_form import CartPoleRegularForm, RegularForm
+from ..systems import CartPole, System
+from ..systems.base import unstack as _unstack
+from .gains import Gains
 
 SWITCHING_KINDS = ("tanh", "sat", "hard")
 VARIANTS = ("paper", "exact")
@@ -22,7 +23,7 @@ _COEFF_FLOOR = 1e-9
 
 
 def switching(kind: str, s: Array, epsilon: ArrayLike) -> Array:
-    """The switching function ``sgn`` of SPEC §3.1.
+    """The switching function ``sgn``.
 
     ``tanh``: ``tanh(s/ε)``; ``sat``: ``clip(s/ε, −1, 1)``; ``hard``: ``sign(s)`` (ε unused).
     """
@@ -42,7 +43,7 @@ class ControlOutput(NamedTuple):
         u: physical input [N].
         s: sliding variables ``(s1, s2, s3, s4)``, shape ``(4,)`` (zeros for controllers
             without them).
-        coeff: coefficient of ``U`` in ``ṡ4`` (``(1 − ∂θ2*/∂θ2)·Υ2``); near zero at a singular
+        coeff: coefficient of ``U`` in ``ṡ4`` (``(1 − ∂z2*/∂z2)·G2``); near zero at a singular
             point of the law. ``inf`` for controllers without one.
         ok: whether the state was inside the controller's domain; outside it ``u = 0``.
     """
@@ -53,12 +54,6 @@ class ControlOutput(NamedTuple):
     ok: Array
 
 
-def _unstack(v: Array) -> tuple[Array, Array, Array, Array]:
-    """A 4-vector as four scalars, so that XLA sees one value of each coordinate (and computes
-    each ``sin``/``cos`` of it once) instead of slices of many different stacked arrays."""
-    return v[0], v[1], v[2], v[3]
-
-
 def _zero_reference(t: Array) -> Array:
     return jnp.zeros_like(t)
 
@@ -66,7 +61,7 @@ def _zero_reference(t: Array) -> Array:
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class BSMC:
-    """Backstepping sliding-mode controller for a system in regular form.
+    """Backstepping sliding-mode controller for a :class:`~bsmc_jax.System`.
 
     Gains, ``ε`` and the model's parameters are array leaves (differentiable); ``variant``,
     ``switching`` and ``reference`` are static.
@@ -74,9 +69,10 @@ class BSMC:
     Attributes:
         gains: ``η1..η4``, ``γ1..γ4``.
         epsilon: switching boundary-layer width ``ε`` (``tanh``, ``sat``).
-        system: the controller's (nominal) model in regular form.
-        variant: ``"paper"`` (``Γ̂1 = F̃11`` with ``z2`` frozen) or ``"exact"``
-            (``Γ̂1 = F̃11`` at ``z2 = 0``, which is ``g`` for the cart-pendulum).
+        system: the controller's (nominal) model; the default is the cart-pendulum.
+        variant: ``"paper"`` (the virtual control ``z1*`` uses the current ``z2``, held
+            frozen while it is differentiated) or ``"exact"`` (it uses ``z2 = 0``; for the
+            cart-pendulum ``Γ̂1 = g``).
         switching: ``"tanh"``, ``"sat"`` or ``"hard"``.
         reference: ``yd(t)`` for ``y1`` (``None``: regulation, ``yd ≡ 0``); its derivatives
             come from automatic differentiation.
@@ -89,7 +85,7 @@ class BSMC:
 
     gains: Gains = dataclasses.field(default_factory=Gains)
     epsilon: ArrayLike = 0.01
-    system: RegularForm = dataclasses.field(default_factory=CartPoleRegularForm)
+    system: System = dataclasses.field(default_factory=CartPole)
     variant: str = dataclasses.field(default="paper", metadata={"static": True})
     switching: str = dataclasses.field(default="tanh", metadata={"static": True})
     reference: Callable[[Array], Array] | None = dataclasses.field(
@@ -107,6 +103,13 @@ class BSMC:
     def __call__(self, x: ArrayLike, t: ArrayLike) -> ControlOutput:
         return bsmc_control(self, x, t)
 
+    @classmethod
+    def for_system(cls, system: System, **kwargs) -> BSMC:
+        """A controller for ``system`` with its default gains and variant (overridable)."""
+        kwargs.setdefault("gains", Gains.for_system(system))
+        kwargs.setdefault("variant", system.default_variant)
+        return cls(system=system, **kwargs)
+
 
 def bsmc_control(ctrl: BSMC, x: ArrayLike, t: ArrayLike) -> ControlOutput:
     """Evaluate the BSMC law at state ``x`` and time ``t``.
@@ -117,7 +120,7 @@ def bsmc_control(ctrl: BSMC, x: ArrayLike, t: ArrayLike) -> ControlOutput:
         y2* = ẏd − η1 s1 − γ1 sgn(s1)                      (eq. 9, with γ1)
         s2  = y2 − y2*
         v   = d/dt(y2*) − s1 − η2 s2 − γ2 sgn(s2)          (eq. 14)
-        θ1* = F̃12⁻¹(v / Γ̂1)                                (eqs. 16, 34)
+        θ1* = κ(ξ, v, ẑ2)  (the system's virtual control)  (eqs. 16, 34)
         s3  = θ1 − θ1*
         θ2* = d/dt(θ1*) − η3 s3 − γ3 sgn(s3)                (eqs. 21, 35)
         s4  = θ2 − θ2*
@@ -126,13 +129,15 @@ def bsmc_control(ctrl: BSMC, x: ArrayLike, t: ArrayLike) -> ControlOutput:
     Every ``d/dt`` is a ``jax.jvp`` along the nominal regular-form vector field plus the
     explicit time derivative through ``yd``. ``d/dt(s4)`` is affine in ``U``; one
     ``jax.linearize`` of ``θ2*`` gives both its drift part and its ``U`` coefficient, and ``U``
-    is solved exactly. In the ``"paper"`` variant the ``z2`` inside ``Γ̂1`` is a separate
-    argument held at its current value while differentiating (never a gradient-stopping
-    primitive, which would also cut the gains' gradients through the state).
+    is solved exactly. The virtual control ``κ`` makes the ``y2`` drift equal ``v`` (for the
+    cart-pendulum ``atan(v / Γ̂1)``). In the ``"paper"`` variant the ``ẑ2`` inside it is the
+    current ``z2``, a separate argument held at its value while differentiating (never a
+    gradient-stopping primitive, which would also cut the gains' gradients through the state);
+    in the ``"exact"`` variant ``ẑ2 = 0``.
 
     Args:
         ctrl: the controller.
-        x: physical state, shape ``(4,)``.
+        x: physical state, shape ``(4,)``, in the system's state order.
         t: time [s], scalar.
 
     Returns:
@@ -176,8 +181,7 @@ def bsmc_control(ctrl: BSMC, x: ArrayLike, t: ArrayLike) -> ControlOutput:
         s1 = xi_[0] - yd(t_)
         s2 = xi_[1] - y2_star(xi_, t_)
         v = ddt(y2_star)(xi_, t_) - s1 - eta[1] * s2 - gamma[1] * sgn(s2)
-        Gamma1_hat = system.F11((*xi_[:3], z2_frozen))
-        return system.F12_inv(v / Gamma1_hat)
+        return system.virtual_control(xi_, v, z2_frozen)
 
     def theta2_star(xi_: Array, t_: Array) -> tuple[Array, Array]:
         s3 = xi_[2] - theta1_star(xi_, t_)

@@ -1,4 +1,4 @@
-"""Response metrics of one trajectory (SPEC §6; the rows of the paper's Table 2).
+"""Response metrics of one trajectory (the rows of the paper's Table 2), for any system.
 
 All functions work on JAX or NumPy arrays, under ``jit`` and ``vmap``; undefined values
 (not settled, no sign change, empty window) are NaN.
@@ -6,20 +6,23 @@ All functions work on JAX or NumPy arrays, under ``jit`` and ``vmap``; undefined
 
 from __future__ import annotations
 
+import dataclasses
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 from jax import Array
 from jax.typing import ArrayLike
 
-from ._scenario import Scenario
-from ._simulate import Trajectory
+from ..sim.loop import Trajectory
+from ..sim.scenario import Scenario
+from ..systems import CartPole, System
 
 DEFAULT_BAND = 0.01
 
 
 class SignalMetrics(NamedTuple):
-    """Step-response metrics of a signal ``e`` on one window (SPEC §6).
+    """Step-response metrics of a signal ``e`` on one window.
 
     Attributes:
         overshoot: ``max e_k`` (signed).
@@ -39,12 +42,12 @@ class SignalMetrics(NamedTuple):
 
 
 class InputMetrics(NamedTuple):
-    """Control-effort metrics (SPEC §6).
+    """Control-effort metrics.
 
     Attributes:
-        energy: ``Σ u_k² dt`` [N²·s].
-        max_abs_u: ``max |u_k|`` [N].
-        total_variation: ``Σ |u_{k+1} − u_k|`` [N] (chattering).
+        energy: ``Σ u_k² dt`` [input unit²·s, N²·s for a force].
+        max_abs_u: ``max |u_k|`` [input unit].
+        total_variation: ``Σ |u_{k+1} − u_k|`` [input unit] (chattering).
     """
 
     energy: Array
@@ -60,7 +63,7 @@ def _first_time(t: Array, cond: Array) -> Array:
 def signal_metrics(
     t: ArrayLike, e: ArrayLike, window: ArrayLike | None = None, band: ArrayLike = DEFAULT_BAND
 ) -> SignalMetrics:
-    """Metrics of samples ``e_k = e(t_k)`` on a window (SPEC §6).
+    """Metrics of samples ``e_k = e(t_k)`` on a window.
 
     With ``e_a`` the first sample of the window, ``t_a`` its time and ``P = max |e_k|``:
 
@@ -142,51 +145,92 @@ def input_metrics(u: ArrayLike, dt: ArrayLike) -> InputMetrics:
     )
 
 
-class TrajectoryMetrics(NamedTuple):
-    """The SPEC §6 metrics of one closed-loop run.
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class TrajectoryMetrics:
+    """The metrics of one closed-loop run, for each of the system's outputs.
+
+    ``metrics["pendulum"]`` is the :class:`SignalMetrics` of that output on the transient
+    window ``[0, t_on)``; :meth:`columns` flattens everything into named columns
+    (``pendulum.settling_time``, ``pendulum_disturbance.peak_abs``,
+    ``pendulum_recovery_time``, ``input.energy``, ...).
 
     Attributes:
-        pendulum: :class:`SignalMetrics` of ``θ`` [rad] on the transient window ``[0, t_on)``.
-        cart: :class:`SignalMetrics` of ``p`` [m] on the transient window.
-        pendulum_disturbance: ``θ`` on the disturbance window ``[t_on, T]``; its
+        names: the outputs' names, in the system's order (static).
+        signals: transient-window metrics per output.
+        disturbance: metrics on the disturbance window ``[t_on, T]`` per output; its
             ``peak_abs`` is the peak deviation (NaN everywhere if there is no such window).
-        cart_disturbance: ``p`` on the disturbance window.
-        pendulum_recovery_time: settling time of ``θ`` on ``[t_off, T]`` [s].
-        cart_recovery_time: settling time of ``p`` on ``[t_off, T]`` [s].
+        recovery_time: settling time on ``[t_off, T]`` [s] per output.
         input: :class:`InputMetrics` over the whole horizon.
     """
 
-    pendulum: SignalMetrics
-    cart: SignalMetrics
-    pendulum_disturbance: SignalMetrics
-    cart_disturbance: SignalMetrics
-    pendulum_recovery_time: Array
-    cart_recovery_time: Array
+    names: tuple[str, ...] = dataclasses.field(metadata={"static": True})
+    signals: tuple[SignalMetrics, ...]
+    disturbance: tuple[SignalMetrics, ...]
+    recovery_time: tuple[Array, ...]
     input: InputMetrics
+
+    def _index(self, name: str) -> int:
+        try:
+            return self.names.index(name)
+        except ValueError:
+            raise KeyError(f"no output {name!r}; outputs: {', '.join(self.names)}") from None
+
+    def __getitem__(self, name: str) -> SignalMetrics:
+        return self.signals[self._index(name)]
+
+    def disturbance_of(self, name: str) -> SignalMetrics:
+        return self.disturbance[self._index(name)]
+
+    def recovery_time_of(self, name: str) -> Array:
+        return self.recovery_time[self._index(name)]
+
+    def columns(self) -> dict[str, Array]:
+        """Every metric as ``{"pendulum.settling_time": value, ...}``, in a fixed order."""
+        cols = {}
+        for name, m in zip(self.names, self.signals, strict=True):
+            cols |= {f"{name}.{k}": v for k, v in m._asdict().items()}
+        for name, m in zip(self.names, self.disturbance, strict=True):
+            cols |= {f"{name}_disturbance.{k}": v for k, v in m._asdict().items()}
+        for name, v in zip(self.names, self.recovery_time, strict=True):
+            cols[f"{name}_recovery_time"] = v
+        cols |= {f"input.{k}": v for k, v in self.input._asdict().items()}
+        return cols
 
 
 def trajectory_metrics(
     traj: Trajectory,
     scenario: Scenario,
-    band_theta: ArrayLike = DEFAULT_BAND,
-    band_p: ArrayLike = DEFAULT_BAND,
+    system: System | None = None,
+    bands: tuple[float, ...] | None = None,
 ) -> TrajectoryMetrics:
-    """All SPEC §6 metrics of a trajectory, with windows from the scenario's force window.
+    """All metrics of a trajectory, with windows from the scenario's force window.
 
     The trajectory must be sampled uniformly (any ``decimate``); energy and total variation
     use the inputs applied over the horizon, i.e. every sample but the last.
+
+    Args:
+        traj: the run.
+        scenario: its scenario (for the windows).
+        system: the system simulated (default: the cart-pendulum); gives the outputs.
+        bands: absolute settling band per output (default: the outputs' own).
     """
+    system = CartPole() if system is None else system
+    bands = tuple(o.band for o in system.outputs) if bands is None else tuple(bands)
     t = traj.t
-    theta, p = traj.x[:, 2], traj.x[:, 0]
     transient = t < scenario.t_on
     disturbance = t >= scenario.t_on
     after = t >= scenario.t_off
+    sig, dist, rec = [], [], []
+    for o, b in zip(system.outputs, bands, strict=True):
+        e = traj.x[:, o.state]
+        sig.append(signal_metrics(t, e, transient, b))
+        dist.append(signal_metrics(t, e, disturbance, b))
+        rec.append(signal_metrics(t, e, after, b).settling_time)
     return TrajectoryMetrics(
-        pendulum=signal_metrics(t, theta, transient, band_theta),
-        cart=signal_metrics(t, p, transient, band_p),
-        pendulum_disturbance=signal_metrics(t, theta, disturbance, band_theta),
-        cart_disturbance=signal_metrics(t, p, disturbance, band_p),
-        pendulum_recovery_time=signal_metrics(t, theta, after, band_theta).settling_time,
-        cart_recovery_time=signal_metrics(t, p, after, band_p).settling_time,
+        names=tuple(o.name for o in system.outputs),
+        signals=tuple(sig),
+        disturbance=tuple(dist),
+        recovery_time=tuple(rec),
         input=input_metrics(traj.u[:-1], t[1] - t[0]),
     )

@@ -1,4 +1,8 @@
-"""The JSON gains file (SPEC §8): validated loading and atomic writing."""
+"""The JSON gains file: validated loading and atomic writing.
+
+Schema ``bsmc-gains/2`` names its ``"system"`` and carries that system's ``plant`` block;
+``bsmc-gains/1`` files (which have neither field) load as the cart-pendulum.
+"""
 
 from __future__ import annotations
 
@@ -10,14 +14,16 @@ from typing import Any
 
 import numpy as np
 
-from ._controller import SWITCHING_KINDS, VARIANTS
-from ._gains import Gains, validate_gains
-from ._io import atomic_write_bytes, read_json
-from ._plant import CartPoleParams
+from ..control.bsmc import SWITCHING_KINDS, VARIANTS
+from ..control.gains import Gains, validate_gains
+from ..systems import SYSTEMS, CartPole, System, system_class
+from .files import atomic_write_bytes, read_json
 
-SCHEMA = "bsmc-gains/1"
-_TOP_KEYS = {"schema", "gains", "controller", "plant", "objective", "metrics", "provenance"}
-_PLANT_KEYS = ("M", "m", "l", "g")
+SCHEMA = "bsmc-gains/2"
+SCHEMA_V1 = "bsmc-gains/1"
+_TOP_KEYS = {
+    "schema", "system", "gains", "controller", "plant", "objective", "metrics", "provenance",
+}  # fmt: skip
 
 
 class GainsFileError(ValueError):
@@ -36,7 +42,7 @@ class GainsFile:
         epsilon: switching boundary-layer width ``ε``.
         u_max: actuator limit [N] the gains were tuned with (``controller.u_max`` in the
             file, optional; absent or ``null`` means no limit).
-        plant: nominal plant the gains were designed for.
+        plant: the system (with its nominal parameters) the gains were designed for.
         objective: tuning objective settings (free-form; filled by the tuner).
         metrics: ``initial`` / ``train`` / ``validation`` metrics (free-form).
         provenance: how the file was made (free-form).
@@ -47,14 +53,26 @@ class GainsFile:
     switching: str = "tanh"
     epsilon: float = 0.01
     u_max: float = math.inf
-    plant: CartPoleParams = dataclasses.field(default_factory=CartPoleParams)
+    plant: System = dataclasses.field(default_factory=CartPole)
     objective: dict[str, Any] = dataclasses.field(default_factory=dict)
     metrics: dict[str, Any] = dataclasses.field(default_factory=dict)
     provenance: dict[str, Any] = dataclasses.field(default_factory=dict)
 
+    @classmethod
+    def for_system(cls, system: System, **kwargs) -> GainsFile:
+        """A gains file with ``system``'s default gains and variant."""
+        kwargs.setdefault("gains", Gains.for_system(system))
+        kwargs.setdefault("variant", system.default_variant)
+        return cls(plant=system, **kwargs)
+
+    @property
+    def system(self) -> str:
+        return self.plant.name
+
     def to_json(self) -> dict[str, Any]:
         return {
             "schema": SCHEMA,
+            "system": self.plant.name,
             "gains": {
                 "eta": [float(v) for v in np.asarray(self.gains.eta)],
                 "gamma": [float(v) for v in np.asarray(self.gains.gamma)],
@@ -65,7 +83,7 @@ class GainsFile:
                 "epsilon": float(self.epsilon),
                 **({"u_max": float(self.u_max)} if math.isfinite(self.u_max) else {}),
             },
-            "plant": {k: float(getattr(self.plant, k)) for k in _PLANT_KEYS},
+            "plant": self.plant.param_values(),
             "objective": _json_safe(self.objective),
             "metrics": _json_safe(self.metrics),
             "provenance": _json_safe(self.provenance),
@@ -130,8 +148,20 @@ def parse_gains_json(doc: Any, source: str = "gains file") -> GainsFile:
         raise err(f"unknown field '{unknown[0]}'")
     if "schema" not in doc:
         raise err("missing field 'schema'")
-    if doc["schema"] != SCHEMA:
-        raise err(f"unknown schema {doc['schema']!r}; expected {SCHEMA!r}")
+    if doc["schema"] not in (SCHEMA, SCHEMA_V1):
+        raise err(f"unknown schema {doc['schema']!r}; expected {SCHEMA!r} (or {SCHEMA_V1!r})")
+    if doc["schema"] == SCHEMA_V1:
+        if "system" in doc:
+            raise err(f"unknown field 'system' (schema {SCHEMA_V1!r} is the cart-pendulum's)")
+        cls = CartPole
+    else:
+        if "system" not in doc:
+            raise err("missing field 'system'")
+        if doc["system"] not in SYSTEMS:
+            raise err(
+                f"field 'system' must be one of {', '.join(SYSTEMS)}, got {doc['system']!r}"
+            )
+        cls = system_class(doc["system"])
 
     g = _section(doc, "gains", ("eta", "gamma"), err)
     for name in ("eta", "gamma"):
@@ -156,8 +186,10 @@ def parse_gains_json(doc: Any, source: str = "gains file") -> GainsFile:
     u_max = c.get("u_max")
     u_max = math.inf if u_max is None else _number(u_max, "controller.u_max", err)
 
-    p = _section(doc, "plant", _PLANT_KEYS, err)
-    plant = CartPoleParams(**{k: _number(p[k], f"plant.{k}", err) for k in _PLANT_KEYS})
+    p = _section(doc, "plant", cls.param_names, err)
+    plant = cls.from_param_values(
+        {k: _number(p[k], f"plant.{k}", err) for k in cls.param_names}
+    )
 
     extras = {}
     for key in ("objective", "metrics", "provenance"):
@@ -177,7 +209,7 @@ def parse_gains_json(doc: Any, source: str = "gains file") -> GainsFile:
 
 
 def load_gains_file(path: str | os.PathLike) -> GainsFile:
-    """Read and validate a gains file (SPEC §8).
+    """Read and validate a gains file.
 
     Raises:
         GainsFileError: unreadable file, invalid JSON, or a schema violation; the message is
@@ -188,7 +220,7 @@ def load_gains_file(path: str | os.PathLike) -> GainsFile:
 
 
 def save_gains_file(path: str | os.PathLike, contents: GainsFile) -> None:
-    """Validate ``contents`` and write it atomically as a SPEC §8 gains file."""
+    """Validate ``contents`` and write it atomically as a ``bsmc-gains/2`` file."""
     doc = contents.to_json()
     parse_gains_json(doc, f"gains to write to {os.fspath(path)}")
     text = json.dumps(doc, indent=2, allow_nan=False) + "\n"

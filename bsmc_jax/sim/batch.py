@@ -12,19 +12,24 @@ import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from ._metrics import DEFAULT_BAND, TrajectoryMetrics
-from ._plant import CartPoleParams
-from ._scenario import Scenario
-from ._simulate import (
+from ..metrics.signal import TrajectoryMetrics
+from ..metrics.streaming import stream_metrics
+from ..systems import CartPole, System
+from .loop import (
     MODES,
     Controller,
+    Limits,
+    Status,
     Trajectory,
-    _check_concrete_limits,
     _simulate,
+    check_limits,
+    check_scenario,
     num_steps,
+    plant_of,
     scenario_features,
+    with_overrides,
 )
-from ._streaming import stream_metrics
+from .scenario import Scenario
 
 
 class BatchResult(NamedTuple):
@@ -32,8 +37,8 @@ class BatchResult(NamedTuple):
 
     Attributes:
         metrics: :class:`TrajectoryMetrics` of every scenario.
-        diverged, t_diverged, singular, min_abs_coeff, max_abs_u_demand: as in
-            :class:`Trajectory`.
+        diverged, t_diverged, singular, min_abs_coeff, max_abs_u_demand, status, bound: as
+            in :class:`Trajectory`.
         recovery_window: whether the run has samples at or after ``t_off``.
         trajectories: decimated trajectories of the scenarios in ``trajectory_ids`` (or
             ``None``).
@@ -47,17 +52,21 @@ class BatchResult(NamedTuple):
     min_abs_coeff: np.ndarray
     max_abs_u_demand: np.ndarray
     recovery_window: np.ndarray
+    status: np.ndarray
+    bound: np.ndarray
     trajectories: Trajectory | None = None
     trajectory_ids: np.ndarray | None = None
 
     @property
     def success(self) -> np.ndarray:
-        """Settled and not diverged: finite transient settling times of ``θ`` and ``p``, and
+        """Settled and not diverged: finite transient settling times of every output, and
         finite recovery times wherever the run has a recovery window ``[t_off, T]``."""
         m = self.metrics
-        ok = ~self.diverged & np.isfinite(m.pendulum.settling_time)
-        ok &= np.isfinite(m.cart.settling_time)
-        recovered = np.isfinite(m.pendulum_recovery_time) & np.isfinite(m.cart_recovery_time)
+        ok = ~self.diverged
+        recovered = np.ones_like(ok)
+        for sig, rec in zip(m.signals, m.recovery_time, strict=True):
+            ok = ok & np.isfinite(sig.settling_time)
+            recovered = recovered & np.isfinite(rec)
         return ok & (recovered | ~self.recovery_window)
 
 
@@ -100,12 +109,11 @@ def simulate_batch(
     T: float = 40.0,
     dt: float = 1e-3,
     mode: str = "sampled",
-    plant: CartPoleParams | None = None,
-    u_max: float = math.inf,
-    theta_max: float = 1.4,
-    p_max: float = 50.0,
-    coeff_min: float = 1e-3,
-    bands: tuple[float, float] = (DEFAULT_BAND, DEFAULT_BAND),
+    plant: System | None = None,
+    limits: Limits | None = None,
+    u_max: float | None = None,
+    coeff_min: float | None = None,
+    bands: tuple[float, ...] | None = None,
     chunk: int | None = None,
     devices: Sequence[jax.Device] | None = None,
     record: Sequence[int] | None = None,
@@ -113,7 +121,7 @@ def simulate_batch(
     progress: Callable[[int, int], None] | None = None,
     sink: list | None = None,
 ) -> BatchResult:
-    """Simulate a batch of scenarios and return every scenario's SPEC §6 metrics.
+    """Simulate a batch of scenarios and return every scenario's metrics.
 
     The metrics are computed inside the scan (``jax.vmap`` of :func:`stream_metrics`), so
     memory is O(batch): no array of size batch × steps is made unless ``record`` asks for the
@@ -127,8 +135,8 @@ def simulate_batch(
     Args:
         controller: the controller, e.g. :class:`BSMC`.
         scenarios: a :class:`Scenario` with a leading batch axis (see :func:`sample_scenarios`).
-        T, dt, mode, plant, u_max, theta_max, p_max, coeff_min: as in :func:`simulate`.
-        bands: absolute settling bands ``(θ [rad], p [m])``.
+        T, dt, mode, plant, limits, u_max, coeff_min: as in :func:`simulate`.
+        bands: absolute settling band per output of the system (default: the outputs').
         chunk: scenarios per compiled call; the last chunk is padded, so every chunk has the
             same shape and compiles once.
         devices: devices to shard each chunk over.
@@ -157,11 +165,13 @@ def simulate_batch(
             raise ValueError(f"record indices must be in [0, {B}), got {ids.tolist()}")
     if not isinstance(decimate, int) or decimate < 1:
         raise ValueError(f"decimate must be a positive integer, got {decimate!r}")
-    plant = CartPoleParams() if plant is None else plant
-    _check_concrete_limits(scenarios, theta_max)
+    plant = plant_of(controller, plant)
+    limits = with_overrides(limits, u_max, coeff_min)
+    check_limits(plant, limits)
+    check_scenario(plant, scenarios, limits)
     scenarios = jax.tree.map(np.asarray, scenarios)
     features = scenario_features(scenarios)
-    limits = (u_max, theta_max, p_max, coeff_min)
+    bands = None if bands is None else tuple(float(b) for b in bands)
     devices = list(jax.local_devices() if devices is None else devices)
     n_dev = len(devices)
     chunk = min(chunk, B)
@@ -211,51 +221,57 @@ def batch_result_from_chunks(parts: list) -> BatchResult:
 
 def metric_columns(metrics: TrajectoryMetrics) -> dict[str, np.ndarray]:
     """Flatten batched metrics into ``{"pendulum.settling_time": array, ...}``."""
-    cols = {}
-    for name, value in metrics._asdict().items():
-        if hasattr(value, "_asdict"):
-            for sub, v in value._asdict().items():
-                cols[f"{name}.{sub}"] = np.asarray(v)
-        else:
-            cols[name] = np.asarray(value)
-    return cols
+    return {k: np.asarray(v) for k, v in metrics.columns().items()}
 
 
-_X0_NAMES = ("p0", "p_dot0", "theta0", "theta_dot0")
+def _field_names(f: dataclasses.Field, system: type[System], width: int) -> list[str]:
+    if f.name == "x0":
+        return [f"{s}0" for s in system.state_names]
+    return [f"{f.name}[{i}]" for i in range(width)]
 
 
-def scenario_columns(scenarios: Scenario) -> dict[str, np.ndarray]:
-    """Flatten a batch of scenarios into named columns (vector fields get ``[i]`` suffixes)."""
+def scenario_columns(scenarios: Scenario, system: System | None = None) -> dict[str, np.ndarray]:
+    """Flatten a batch of scenarios into named columns: the initial state as ``<state>0``,
+    the parameter errors by name (the system's, neutral where missing), other vector fields
+    with ``[i]`` suffixes."""
+    system = CartPole() if system is None else system
+    B = np.shape(scenarios.x0)[0]
     cols = {}
     for f in dataclasses.fields(scenarios):
+        if f.name == "errors":
+            errs = scenarios.errors
+            for e in system.errors:
+                v = errs.get(e.name, e.neutral)
+                cols[e.name] = np.broadcast_to(np.asarray(v, dtype=float), (B,))
+            continue
         a = np.asarray(getattr(scenarios, f.name))
         if a.ndim == 1:
             cols[f.name] = a
         else:
-            names = _X0_NAMES if f.name == "x0" else None
-            for i in range(a.shape[1]):
-                cols[names[i] if names else f"{f.name}[{i}]"] = a[:, i]
+            for name, i in zip(_field_names(f, system, a.shape[1]), range(a.shape[1]), strict=True):
+                cols[name] = a[:, i]
     return cols
 
 
-def scenario_from_columns(row: dict[str, float]) -> Scenario:
+def scenario_from_columns(row: dict[str, float], system: System | None = None) -> Scenario:
     """Inverse of :func:`scenario_columns` for one row (e.g. read back from ``bsmc batch``'s
     CSV), so that any scenario of a batch can be replayed on its own.
 
     Raises:
         ValueError: naming the first missing column.
     """
+    system = CartPole() if system is None else system
+    template = Scenario.default_for(system)
     values = {}
     for f in dataclasses.fields(Scenario):
-        template = np.asarray(getattr(Scenario(), f.name))
-        if template.ndim == 0:
-            names = [f.name]
-        else:
-            names = (
-                list(_X0_NAMES)
-                if f.name == "x0"
-                else [f"{f.name}[{i}]" for i in range(template.shape[0])]
-            )
+        if f.name == "errors":
+            missing = [e.name for e in system.errors if e.name not in row]
+            if missing:
+                raise ValueError(f"missing scenario column '{missing[0]}'")
+            values["errors"] = {e.name: np.float64(row[e.name]) for e in system.errors}
+            continue
+        shape = np.shape(getattr(template, f.name))
+        names = [f.name] if not shape else _field_names(f, system, shape[0])
         missing = [k for k in names if k not in row]
         if missing:
             raise ValueError(f"missing scenario column '{missing[0]}'")
@@ -263,7 +279,7 @@ def scenario_from_columns(row: dict[str, float]) -> Scenario:
         if f.name == "key":
             values[f.name] = v.astype(np.uint32)
         else:
-            values[f.name] = v[0] if template.ndim == 0 else v
+            values[f.name] = v[0] if not shape else v
     return Scenario(**values)
 
 
@@ -280,17 +296,22 @@ def _stats(v: np.ndarray) -> dict[str, float | int | None]:
     }
 
 
-def summarize(result: BatchResult, scenarios: Scenario, worst: int = 5) -> dict[str, Any]:
+def summarize(
+    result: BatchResult, scenarios: Scenario, worst: int = 5, system: System | None = None
+) -> dict[str, Any]:
     """Summary statistics of a batch (JSON-ready): success rate, diverged count, statistics
     of each metric over the finite cases, and the worst scenarios with their parameters.
 
     Worst first: diverged runs (earliest divergence first), then runs that did not settle,
-    then the longest ``max(settling time of θ, settling time of p)``.
+    then the longest settling time of any output.
     """
+    system = CartPole() if system is None else system
     m = metric_columns(result.metrics)
     success = result.success
     B = success.shape[0]
-    ts = np.fmax(m["pendulum.settling_time"], m["cart.settling_time"])
+    ts = np.asarray(result.metrics.signals[0].settling_time)
+    for sig in result.metrics.signals[1:]:
+        ts = np.fmax(ts, np.asarray(sig.settling_time))
     unsettled = ~np.isfinite(ts)
     score = np.where(
         result.diverged,
@@ -298,7 +319,7 @@ def summarize(result: BatchResult, scenarios: Scenario, worst: int = 5) -> dict[
         np.where(unsettled, 1e12, np.nan_to_num(ts)),
     )
     order = np.argsort(-score, kind="stable")[: min(worst, B)]
-    scen_cols = scenario_columns(scenarios)
+    scen_cols = scenario_columns(scenarios, system)
 
     def clean(v: float) -> float | None:
         return float(v) if np.isfinite(v) else None
@@ -308,6 +329,7 @@ def summarize(result: BatchResult, scenarios: Scenario, worst: int = 5) -> dict[
         {
             "id": int(i),
             "diverged": bool(result.diverged[i]),
+            "status": Status(int(result.status[i])).name.lower(),
             "t_diverged": clean(result.t_diverged[i]),
             "settling_time": clean(ts[i]),
             "scenario": {k: float(v[i]) for k, v in scen_cols.items()},
@@ -320,6 +342,9 @@ def summarize(result: BatchResult, scenarios: Scenario, worst: int = 5) -> dict[
         "n_success": int(np.sum(success)),
         "n_diverged": int(np.sum(result.diverged)),
         "n_singular": int(np.sum(result.singular)),
+        "status_counts": {
+            st.name.lower(): int(np.sum(result.status == int(st))) for st in Status
+        },
         "metrics": {k: _stats(v) for k, v in m.items()},
         "worst": worst_cases,
     }

@@ -1,4 +1,4 @@
-"""SPEC §6 metrics computed while the scan runs, with O(1) memory per scenario.
+"""Metrics computed while the scan runs, with O(1) memory per scenario.
 
 Everything in :func:`~bsmc_jax.signal_metrics` is a running quantity except the start-at-rest
 rise time, whose thresholds ``0.1 P`` and ``0.9 P`` depend on the window's final peak ``P``.
@@ -18,11 +18,24 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
-from ._metrics import DEFAULT_BAND, InputMetrics, SignalMetrics, TrajectoryMetrics
-from ._simulate import Sample, closed_loop, is_singular
+from ..sim.loop import Limits, Sample, closed_loop, final_status, is_singular
+from .accumulators import (
+    InputAccumulator,
+    Settling,
+    input_init,
+    input_readout,
+    input_update,
+    settling_hard,
+    settling_init,
+    settling_update,
+)
+from .signal import SignalMetrics, TrajectoryMetrics
 
 #: Target number of checkpoint segments per run.
 N_SEGMENTS = 128
+
+#: Windows, in the order of the accumulators: transient, disturbance, recovery.
+_WINDOWS = 3
 
 
 class SignalAccumulator(NamedTuple):
@@ -40,9 +53,7 @@ class SignalAccumulator(NamedTuple):
     t_in10: Array
     opp: Array
     t_opp: Array
-    any_out: Array
-    t_after_out: Array
-    last_out: Array
+    settle: Settling
 
 
 def _acc_init(dtype) -> SignalAccumulator:
@@ -62,9 +73,7 @@ def _acc_init(dtype) -> SignalAccumulator:
         t_in10=c(jnp.nan),
         opp=c(-1.0),
         t_opp=c(jnp.nan),
-        any_out=jnp.array(False),
-        t_after_out=c(jnp.nan),
-        last_out=jnp.array(False),
+        settle=settling_init(dtype)._replace(t_after_out=c(jnp.nan)),
     )
 
 
@@ -77,7 +86,6 @@ def _acc_update(
     band = jnp.where(start, jnp.maximum(0.02 * a, b_abs), acc.band)
     new_peak = w & (a > acc.P)
     opp = w & (e * jnp.sign(e_a) < 0) & (a > acc.opp)
-    out = a > band
     nan = jnp.isnan
     return SignalAccumulator(
         started=acc.started | w,
@@ -92,9 +100,7 @@ def _acc_update(
         t_in10=jnp.where(w & nan(acc.t_in10) & (a <= 0.1 * jnp.abs(e_a)), t, acc.t_in10),
         opp=jnp.where(opp, a, acc.opp),
         t_opp=jnp.where(opp, t, acc.t_opp),
-        any_out=acc.any_out | (w & out),
-        t_after_out=jnp.where(w & out, t_next, acc.t_after_out),
-        last_out=jnp.where(w, out, acc.last_out),
+        settle=settling_update(acc.settle, w, t_next, a, band),
     )
 
 
@@ -105,7 +111,6 @@ def _acc_finish(acc: SignalAccumulator, t_rest10: Array, t_rest90: Array) -> Sig
     peak = jnp.where(
         displaced, jnp.where(acc.opp >= 0, acc.t_opp - acc.t_a, nan), acc.t_P - acc.t_a
     )
-    settling = jnp.where(acc.last_out, nan, jnp.where(acc.any_out, acc.t_after_out - acc.t_a, 0.0))
 
     def win(v):
         return jnp.where(acc.started, v, nan)
@@ -115,24 +120,16 @@ def _acc_finish(acc: SignalAccumulator, t_rest10: Array, t_rest90: Array) -> Sig
         undershoot=win(acc.e_min),
         rise_time=win(rise),
         peak_time=win(peak),
-        settling_time=win(settling),
+        settling_time=win(settling_hard(acc.settle, acc.t_a)),
         peak_abs=win(acc.P),
     )
 
 
 class _Streams(NamedTuple):
-    """Accumulators: (θ, p) × (transient, disturbance, recovery), and the input's."""
+    """Accumulators: every window × every output (window-major), and the input's."""
 
     signals: tuple[SignalAccumulator, ...]
-    energy: Array
-    max_abs_u: Array
-    tv: Array
-    u_prev: Array
-
-
-# Signal-window pairs, in the order of _Streams.signals: (state index, window kind).
-_PAIRS = ((2, 0), (0, 0), (2, 1), (0, 1), (2, 2), (0, 2))
-_RISE_PAIRS = 4  # the first four (transient and disturbance windows) need rise times
+    u: InputAccumulator
 
 
 def _windows(scenario, t: Array) -> tuple[Array, Array, Array]:
@@ -149,61 +146,49 @@ class StreamResult(NamedTuple):
     min_abs_coeff: Array
     max_abs_u_demand: Array
     recovery_window: Array
+    status: Array
+    bound: Array
 
 
 def stream_metrics(
     controller,
     scenario,
     plant,
-    limits: tuple,
+    limits: Limits,
     *,
     n: int,
     dt: float,
     mode: str,
     features,
-    bands: tuple = (DEFAULT_BAND, DEFAULT_BAND),
+    bands: tuple | None = None,
 ) -> StreamResult:
-    """Simulate one scenario and return its SPEC §6 metrics without storing the trajectory.
+    """Simulate one scenario and return its metrics without storing the trajectory.
 
     The metrics equal :func:`~bsmc_jax.trajectory_metrics` of the full-rate trajectory of the
-    same run. Traceable; ``vmap`` it over a batch of scenarios.
+    same run, for every output of ``plant`` (a :class:`~bsmc_jax.System`). Traceable; ``vmap``
+    it over a batch of scenarios.
     """
     init, step, sample_at = closed_loop(
         controller, scenario, plant, limits, dt=dt, mode=mode, features=features
     )
     dtype = init.x.dtype
-    band_theta, band_p = bands
-
-    def b_abs(state_index: int):
-        return band_theta if state_index == 2 else band_p
+    outputs = plant.outputs
+    n_out = len(outputs)
+    bands = tuple(o.band for o in outputs) if bands is None else tuple(bands)
+    # (state index, window kind, band) of each accumulator, window-major.
+    pairs = tuple((o.state, kind, b) for kind in range(_WINDOWS) for o, b in zip(outputs, bands, strict=True))
+    n_rise = 2 * n_out  # the transient and disturbance windows need rise times
 
     def observe(streams: _Streams, smp: Sample, i: Array, applied: Array) -> _Streams:
         t_next = (i + 1).astype(dtype) * dt
         wins = _windows(scenario, smp.t)
         signals = tuple(
-            _acc_update(acc, wins[kind], smp.t, t_next, smp.x[idx], b_abs(idx))
-            for acc, (idx, kind) in zip(streams.signals, _PAIRS, strict=True)
+            _acc_update(acc, wins[kind], smp.t, t_next, smp.x[idx], b)
+            for acc, (idx, kind, b) in zip(streams.signals, pairs, strict=True)
         )
-        u = smp.u
-        first = i == 0
-        return _Streams(
-            signals=signals,
-            energy=streams.energy + jnp.where(applied, u * u * dt, 0.0),
-            max_abs_u=jnp.where(
-                applied, jnp.maximum(streams.max_abs_u, jnp.abs(u)), streams.max_abs_u
-            ),
-            tv=streams.tv + jnp.where(applied & ~first, jnp.abs(u - streams.u_prev), 0.0),
-            u_prev=jnp.where(applied, u, streams.u_prev),
-        )
+        return _Streams(signals=signals, u=input_update(streams.u, smp.u, dt, applied, i == 0))
 
-    zero = jnp.zeros((), dtype)
-    streams0 = _Streams(
-        signals=tuple(_acc_init(dtype) for _ in _PAIRS),
-        energy=zero,
-        max_abs_u=zero,
-        tv=zero,
-        u_prev=zero,
-    )
+    streams0 = _Streams(signals=tuple(_acc_init(dtype) for _ in pairs), u=input_init(dtype))
     C = max(1, math.ceil(n / N_SEGMENTS))
     n_full, rem = divmod(n, C)
 
@@ -213,14 +198,14 @@ def stream_metrics(
         return (carry, observe(streams, smp, i, jnp.array(True))), None
 
     def segment(state, j):
-        peaks = jnp.stack([state[1].signals[k].P for k in range(_RISE_PAIRS)])
+        peaks = jnp.stack([state[1].signals[k].P for k in range(n_rise)])
         new_state, _ = jax.lax.scan(plain_step, state, j * C + jnp.arange(C))
         return new_state, (state[0], peaks)
 
     # Whole segments, then the shorter last one (if any): no per-step masking.
     state, (checkpoints, seg_peaks) = jax.lax.scan(segment, (init, streams0), jnp.arange(n_full))
     if rem:
-        last_peaks = jnp.stack([state[1].signals[k].P for k in range(_RISE_PAIRS)])
+        last_peaks = jnp.stack([state[1].signals[k].P for k in range(n_rise)])
         checkpoints = jax.tree.map(
             lambda a, b: jnp.concatenate([a, b[None]]), checkpoints, state[0]
         )
@@ -229,11 +214,12 @@ def stream_metrics(
     carry, streams = state
     final = sample_at(carry, jnp.asarray(n))
     streams = observe(streams, final, jnp.asarray(n), jnp.array(False))
+    state_of = jnp.asarray([o.state for o in outputs])
 
     def first_crossing(k: Array, level: Array) -> Array:
-        """Time of the first sample of pair ``k``'s window with ``|e| ≥ level``."""
-        idx = jnp.where(k % 2 == 0, 2, 0)
-        kind = k // 2
+        """Time of the first sample of accumulator ``k``'s window with ``|e| ≥ level``."""
+        idx = state_of[k % n_out]
+        kind = k // n_out
         j = jnp.maximum(jnp.sum(seg_peaks[:, k] < level) - 1, 0)
         start = jax.tree.map(lambda a: a[j], checkpoints)
 
@@ -249,26 +235,22 @@ def stream_metrics(
         (_, found), _ = jax.lax.scan(body, (start, jnp.asarray(jnp.nan, dtype)), jnp.arange(C))
         return jnp.where(jnp.isnan(found), final.t, found)
 
-    peaks = jnp.stack([streams.signals[k].P for k in range(_RISE_PAIRS)])
-    ks = jnp.arange(_RISE_PAIRS)
+    peaks = jnp.stack([streams.signals[k].P for k in range(n_rise)])
+    ks = jnp.arange(n_rise)
     levels = jnp.concatenate([0.1 * peaks, 0.9 * peaks])
     crossings = jax.vmap(first_crossing)(jnp.concatenate([ks, ks]), levels)
-    t10, t90 = crossings[:_RISE_PAIRS], crossings[_RISE_PAIRS:]
+    t10, t90 = crossings[:n_rise], crossings[n_rise:]
 
     sig = [
-        _acc_finish(acc, t10[k], t90[k]) if k < _RISE_PAIRS else _acc_finish(acc, 0.0, 0.0)
+        _acc_finish(acc, t10[k], t90[k]) if k < n_rise else _acc_finish(acc, 0.0, 0.0)
         for k, acc in enumerate(streams.signals)
     ]
     metrics = TrajectoryMetrics(
-        pendulum=sig[0],
-        cart=sig[1],
-        pendulum_disturbance=sig[2],
-        cart_disturbance=sig[3],
-        pendulum_recovery_time=sig[4].settling_time,
-        cart_recovery_time=sig[5].settling_time,
-        input=InputMetrics(
-            energy=streams.energy, max_abs_u=streams.max_abs_u, total_variation=streams.tv
-        ),
+        names=tuple(o.name for o in outputs),
+        signals=tuple(sig[:n_out]),
+        disturbance=tuple(sig[n_out : 2 * n_out]),
+        recovery_time=tuple(m.settling_time for m in sig[2 * n_out :]),
+        input=input_readout(streams.u),
     )
     return StreamResult(
         metrics=metrics,
@@ -277,5 +259,7 @@ def stream_metrics(
         singular=is_singular(carry, limits),
         min_abs_coeff=carry.min_abs_coeff,
         max_abs_u_demand=carry.max_abs_u_demand,
-        recovery_window=streams.signals[4].started,
+        recovery_window=streams.signals[2 * n_out].started,
+        status=final_status(carry, limits),
+        bound=carry.bound,
     )

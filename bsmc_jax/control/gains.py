@@ -1,4 +1,4 @@
-"""The eight BSMC gains (SPEC §3) as an immutable pytree."""
+"""The eight BSMC gains as an immutable pytree."""
 
 from __future__ import annotations
 
@@ -8,6 +8,9 @@ from typing import NamedTuple
 import numpy as np
 from jax import Array
 
+from ..systems.cart_pole import TABLE1_ETA as _TABLE1_ETA
+from ..systems.cart_pole import TABLE1_GAMMA as _TABLE1_GAMMA
+
 
 def _frozen(values: tuple[float, ...]) -> np.ndarray:
     a = np.array(values, dtype=np.float64)
@@ -15,12 +18,13 @@ def _frozen(values: tuple[float, ...]) -> np.ndarray:
     return a
 
 
-TABLE1_ETA = _frozen((2.45, 2.41, 2.40, 2.24))
-TABLE1_GAMMA = _frozen((0.006, 0.006, 0.006, 0.006))
+TABLE1_ETA = _frozen(_TABLE1_ETA)
+TABLE1_GAMMA = _frozen(_TABLE1_GAMMA)
 
 
 class Gains(NamedTuple):
-    """Gains ``η1..η4 > 0`` and ``γ1..γ4 ≥ 0``; the default is the paper's Table 1.
+    """Gains ``η1..η4 > 0`` and ``γ1..γ4 ≥ 0``; the default is the paper's Table 1 (for the
+    cart-pendulum; :meth:`for_system` gives another system's defaults).
 
     Attributes:
         eta: ``(η1, η2, η3, η4)``, shape ``(4,)``: the linear (proportional) reaching gains.
@@ -33,6 +37,11 @@ class Gains(NamedTuple):
 
     eta: Array | np.ndarray = TABLE1_ETA
     gamma: Array | np.ndarray = TABLE1_GAMMA
+
+    @classmethod
+    def for_system(cls, system) -> Gains:
+        """The default gains of ``system`` (a :class:`~bsmc_jax.System` or its class)."""
+        return cls(eta=_frozen(system.default_eta), gamma=_frozen(system.default_gamma))
 
 
 def validate_gains(eta: object, gamma: object, where: str = "gains") -> Gains:

@@ -1,0 +1,299 @@
+"""What every ``bsmc`` command shares: the bad-input error, option types and groups, output
+checks, the controller set-up and text formatting. Public: command plug-ins (``bsmc tune``
+from the ``tuning`` package) build on it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import difflib
+import math
+import os
+import re
+from pathlib import Path
+from typing import Any, NamedTuple, NoReturn
+
+EXIT_BAD_INPUT = 2
+CACHE_ENV = "BSMC_CACHE_DIR"
+PLOT_FORMATS = (".png", ".pdf", ".svg")
+
+
+class BadInput(Exception):
+    """Raised for any user error; turned into one line on stderr and exit status 2."""
+
+
+class Parser(argparse.ArgumentParser):
+    """An ``ArgumentParser`` whose errors are :class:`BadInput` (one line, status 2), naming
+    the system's states when an option is not one of them."""
+
+    system_cls: Any = None
+
+    def error(self, message: str) -> NoReturn:
+        m = re.match(r"unrecognized arguments: (\S+)", message)
+        cls = self.system_cls
+        if m and cls is not None and re.fullmatch(r"--[a-z-]+(0|-max)", m.group(1)):
+            opt = m.group(1)
+            kind = "an initial state" if opt.endswith("0") else "a bounded state"
+            known = " ".join(
+                state_option(s) + ("0" if opt.endswith("0") else "-max")
+                for i, s in enumerate(cls.state_names)
+                if opt.endswith("0") or i in cls.bounded_states()
+            )
+            raise BadInput(f"{opt} is not {kind} of {cls.name} (its options: {known})")
+        if m:
+            close = difflib.get_close_matches(m.group(1).split("=")[0], self._option_names(), 1)
+            if close:
+                message += f" (did you mean {close[0]}?)"
+        raise BadInput(message)
+
+    def _option_names(self) -> list[str]:
+        return [o for a in self._actions for o in a.option_strings]
+
+
+def state_option(state: str) -> str:
+    """``p_dot`` → ``--p-dot``."""
+    return "--" + state.replace("_", "-")
+
+
+def finite(name: str):
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
+        if not math.isfinite(v):
+            raise argparse.ArgumentTypeError(f"must be finite, got {text!r}")
+        return v
+
+    parse.__name__ = name
+    return parse
+
+
+def positive_int(name: str):
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
+        if v < 1:
+            raise argparse.ArgumentTypeError(f"must be >= 1, got {v}")
+        return v
+
+    parse.__name__ = name
+    return parse
+
+
+def add_system_option(p: argparse.ArgumentParser, system_cls: Any) -> None:
+    from ..systems import SYSTEMS
+
+    p.add_argument(
+        "--system",
+        choices=list(SYSTEMS),
+        default=system_cls.name,
+        help=f"the plant ({', '.join(SYSTEMS)}; default cart-pole); "
+        "`--system NAME --help` lists that system's options",
+    )
+
+
+def add_controller_options(p: argparse.ArgumentParser, system_cls: Any) -> None:
+    from ..control.bsmc import SWITCHING_KINDS, VARIANTS
+
+    g = p.add_argument_group("controller")
+    g.add_argument("--gains", metavar="FILE", help="gains file (JSON, schema bsmc-gains/1 or /2)")
+    g.add_argument(
+        "--variant", choices=VARIANTS, help=f"law variant (default: {system_cls.default_variant})"
+    )
+    g.add_argument("--switching", choices=SWITCHING_KINDS, help="switching (default: tanh)")
+    g.add_argument("--epsilon", type=finite("--epsilon"), help="boundary layer ε (default 0.01)")
+    g.add_argument(
+        "--u-max",
+        type=finite("--u-max"),
+        help=f"actuator limit [{system_cls.input_unit}] (default: none)",
+    )
+
+
+def add_bound_options(g: Any, system_cls: Any) -> None:
+    """``--<state>-max`` for every state with a divergence bound."""
+    for i in system_cls.bounded_states():
+        s, unit, b = system_cls.state_names[i], system_cls.state_units[i], system_cls.bounds[i]
+        g.add_argument(
+            state_option(s) + "-max",
+            dest=f"bound_{s}",
+            type=finite(state_option(s) + "-max"),
+            default=b,
+            help=f"divergence |{s}| [{unit}] ({b:g})",
+        )
+
+
+def add_numerics_options(p: argparse.ArgumentParser, system_cls: Any) -> None:
+    from ..sim.loop import MODES
+
+    n = p.add_argument_group("numerics")
+    n.add_argument("--T", type=finite("--T"), default=40.0, help="horizon [s] (40)")
+    n.add_argument("--dt", type=finite("--dt"), default=1e-3, help="RK4 step [s] (0.001)")
+    n.add_argument("--mode", choices=MODES, default="sampled", help="law timing (sampled)")
+    n.add_argument(
+        "--dtype", choices=("float64", "float32"), default="float64", help="precision (float64)"
+    )
+    add_bound_options(n, system_cls)
+
+
+def bounds_of(args: argparse.Namespace, system_cls: Any) -> dict[str, float]:
+    return {
+        system_cls.state_names[i]: getattr(args, f"bound_{system_cls.state_names[i]}")
+        for i in system_cls.bounded_states()
+    }
+
+
+def check_output(path: str | None, option: str, suffixes: tuple[str, ...]) -> Path | None:
+    if path is None:
+        return None
+    p = Path(path)
+    if p.suffix.lower() not in suffixes:
+        raise BadInput(f"{option} {path}: file name must end in {' or '.join(suffixes)}")
+    parent = p.parent if str(p.parent) else Path(".")
+    if not parent.is_dir():
+        raise BadInput(f"{option} {path}: folder {parent} does not exist")
+    if not os.access(parent, os.W_OK):
+        raise BadInput(f"{option} {path}: folder {parent} is not writable")
+    if p.is_dir():
+        raise BadInput(f"{option} {path}: is a folder")
+    return p
+
+
+def enable_compilation_cache() -> None:
+    import jax
+
+    cache = os.environ.get(CACHE_ENV)
+    if cache is None:
+        base = os.environ.get("XDG_CACHE_HOME") or os.path.join(Path.home(), ".cache")
+        cache = os.path.join(base, "bsmc_jax", "jax")
+    if cache.lower() in ("", "off", "0", "none"):
+        return
+    jax.config.update("jax_compilation_cache_dir", cache)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+def fmt(v: Any) -> str:
+    v = float(v)
+    if math.isnan(v):
+        return "—"
+    return f"{v:.4g}"
+
+
+def symbol(label: str) -> str:
+    """The symbol at the end of a label: ``"rod angle θ"`` → ``"θ"``."""
+    return label.split()[-1]
+
+
+def check_limits_args(args: argparse.Namespace, system_cls: Any) -> None:
+    """``--T``/``--dt``, the bounds, ``--epsilon`` and ``--u-max`` (before anything runs)."""
+    from ..sim.loop import Limits, check_limits, num_steps
+
+    try:
+        num_steps(args.T, args.dt)
+        check_limits(system_cls(), Limits(bounds=bounds_of(args, system_cls)))
+    except ValueError as e:
+        raise BadInput(_as_option(str(e))) from None
+    if getattr(args, "epsilon", None) is not None and args.epsilon <= 0:
+        raise BadInput(f"--epsilon must be > 0, got {args.epsilon}")
+    if getattr(args, "u_max", None) is not None and args.u_max <= 0:
+        raise BadInput(f"--u-max must be > 0, got {args.u_max}")
+
+
+def _as_option(message: str) -> str:
+    """``"... bound theta_max must ..."`` → ``"... bound --theta-max must ..."``."""
+    return re.sub(r"\b([a-z_]+)_max\b", lambda m: state_option(m.group(1)) + "-max", message)
+
+
+def load_spec(args: argparse.Namespace, system_cls: Any) -> Any:
+    """The gains file (or the system's defaults); a file for another system is bad input."""
+    from ..io.gains_file import GainsFile, GainsFileError, load_gains_file
+
+    try:
+        spec = load_gains_file(args.gains) if args.gains else GainsFile.for_system(system_cls())
+    except GainsFileError as e:
+        raise BadInput(str(e)) from None
+    if spec.system != system_cls.name:
+        raise BadInput(
+            f"gains file {args.gains} is for the {spec.system} system, not {system_cls.name} "
+            f"(add --system {spec.system})"
+        )
+    return spec
+
+
+def load_ranges(args: argparse.Namespace, system_cls: Any) -> Any:
+    """``--ranges`` (or the system's defaults), validated, inside the divergence bounds."""
+    from ..sim.sampler import ScenarioRanges, load_ranges
+
+    try:
+        ranges = (
+            load_ranges(args.ranges, system_cls) if args.ranges else ScenarioRanges(system_cls)
+        )
+    except ValueError as e:
+        raise BadInput(str(e)) from None
+    for s, b in bounds_of(args, system_cls).items():
+        lo, hi = getattr(ranges, f"{s}0")
+        if max(abs(lo), abs(hi)) >= b:
+            raise BadInput(
+                f"range '{s}0' {[lo, hi]} reaches the divergence threshold "
+                f"{state_option(s)}-max {b:g}"
+            )
+    return ranges
+
+
+def limits_of(args: argparse.Namespace, spec: Any, system_cls: Any) -> Any:
+    """``--u-max`` over the gains file's ``controller.u_max``; the bounds from the options."""
+    from ..sim.loop import Limits
+
+    return Limits(
+        u_max=spec.u_max if args.u_max is None else args.u_max,
+        bounds=bounds_of(args, system_cls),
+    )
+
+
+class Setup(NamedTuple):
+    controller: Any
+    plant: Any
+    dtype: Any
+    label: str
+
+
+def setup(args: argparse.Namespace, spec: Any) -> Setup:
+    """Precision, compilation cache and the controller, with CLI options over the file's."""
+    import jax
+
+    if args.dtype == "float64":
+        jax.config.update("jax_enable_x64", True)
+    enable_compilation_cache()
+
+    import jax.numpy as jnp
+
+    from ..control.bsmc import BSMC
+    from ..control.gains import Gains
+
+    dtype = jnp.dtype(args.dtype)
+    variant = args.variant or spec.variant
+    switching_kind = args.switching or spec.switching
+    epsilon = spec.epsilon if args.epsilon is None else args.epsilon
+
+    def arr(v: Any) -> Any:
+        return jnp.asarray(v, dtype=dtype)
+
+    plant = jax.tree.map(arr, spec.plant)
+    ctrl = BSMC(
+        gains=Gains(eta=arr(spec.gains.eta), gamma=arr(spec.gains.gamma)),
+        epsilon=arr(epsilon),
+        system=plant,
+        variant=variant,
+        switching=switching_kind,
+    )
+    label = f"BSMC ({variant}, {switching_kind}, ε = {epsilon:g}), {args.mode}, dt = {args.dt:g} s"
+    if plant.name != "cart-pole":
+        label = f"{plant.title}: {label}"
+    return Setup(ctrl, plant, dtype, label)
+
+
+def energy_unit(unit: str) -> str:
+    return f"({unit})²·s" if "·" in unit else f"{unit}²·s"

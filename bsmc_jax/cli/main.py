@@ -1,0 +1,97 @@
+"""The ``bsmc`` command line: a thin layer that parses, validates, calls the library, formats.
+
+One module per command (:mod:`.simulate`, :mod:`.batch`, :mod:`.reproduce`); shared options
+and formatting in :mod:`.common`. Further commands plug in through the ``bsmc.commands``
+entry-point group (``bsmc tune`` comes from the ``tuning`` package that way), so this package
+never imports them. Bad input of any kind prints one line ``bsmc: error: ...`` and exits with
+status 2; outputs are written atomically, so a failed run leaves no file behind.
+"""
+
+from __future__ import annotations
+
+import importlib.metadata
+import sys
+from typing import Any
+
+from . import batch, reproduce, simulate
+from .common import EXIT_BAD_INPUT, BadInput, Parser
+
+#: Entry-point group of command plug-ins: objects with ``name``, ``add_parser(sub,
+#: system_cls)`` and ``run(args, system_cls)``.
+PLUGIN_GROUP = "bsmc.commands"
+
+
+def _plugins() -> list[Any]:
+    try:
+        eps = importlib.metadata.entry_points(group=PLUGIN_GROUP)
+    except Exception:  # noqa: BLE001 - broken metadata must not stop the built-in commands
+        return []
+    return [ep.load() for ep in eps]
+
+
+def _system_from_argv(argv: list[str]) -> Any:
+    """The ``--system`` given on the command line (its class), so that each command's
+    options and ``--help`` follow that system's states."""
+    from ..systems import DEFAULT_SYSTEM, system_class
+
+    name = DEFAULT_SYSTEM
+    for i, a in enumerate(argv):
+        if a == "--system" and i + 1 < len(argv):
+            name = argv[i + 1]
+        elif a.startswith("--system="):
+            name = a.split("=", 1)[1]
+    try:
+        return system_class(name)
+    except ValueError as e:
+        raise BadInput(f"--system: {e}") from None
+
+
+def build_parser(system_cls: Any = None, plugins: list[Any] | None = None) -> Parser:
+    from ..systems import CartPole
+
+    system_cls = CartPole if system_cls is None else system_cls
+    Parser.system_cls = system_cls
+    parser = Parser(
+        prog="bsmc",
+        description="Simulate and tune backstepping sliding-mode control (BSMC) of "
+        "underactuated systems: the cart-pendulum, the overhead crane and the TORA.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=Parser)
+    simulate.add_parser(sub, system_cls)
+    batch.add_parser(sub, system_cls)
+    reproduce.add_parser(sub, system_cls)
+    for plugin in _plugins() if plugins is None else plugins:
+        plugin.add_parser(sub, system_cls)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    try:
+        system_cls = _system_from_argv(argv)
+        plugins = _plugins()
+        parser = build_parser(system_cls, plugins)
+        args = parser.parse_args(argv)
+        if args.command is None:
+            parser.print_help()
+            return EXIT_BAD_INPUT
+        commands = {
+            "simulate": simulate.run,
+            "batch": batch.run,
+            "reproduce": reproduce.run,
+        } | {p.name: p.run for p in plugins}
+        return commands[args.command](args, system_cls)
+    except BadInput as e:
+        print(f"bsmc: error: {e}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print("bsmc: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:
+        # The reader of stdout went away (e.g. `| head`); nothing more to say.
+        sys.stderr.close()
+        return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Controllers: the BSMC law, its gains, and the LQR and SMC baselines."""

@@ -1,0 +1,1 @@
+"""Files: atomic writes, JSON reading, the gains file."""

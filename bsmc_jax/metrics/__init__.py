@@ -1,0 +1,1 @@
+"""Response metrics: of a stored trajectory, and streamed inside the scan."""

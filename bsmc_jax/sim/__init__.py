@@ -1,0 +1,1 @@
+"""Simulation: scenarios, the sampler, the closed loop and batches."""

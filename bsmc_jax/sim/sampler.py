@@ -1,0 +1,252 @@
+"""Seeded scenario sampler with named ranges, for any system.
+
+The range names are the system's state names with ``0`` appended (``p0``, ``theta_dot0``), the
+disturbance fields (``amplitude``, ``omega``, ``phase``, ``t_on``, ``duration``, ``bias``,
+``delta2_amp``, ``delta2_omega``, ``delta4_amp``, ``delta4_omega``), the system's parameter
+errors (``M_scale``, ``b_c``, ...) and ``noise_`` + each state name.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from ..io.files import read_json
+from ..systems import DEFAULT_SYSTEM, System, system_class
+from .scenario import N_DELTA_TERMS, Scenario
+
+Range = tuple[float, float]
+_TWO_PI = 2.0 * math.pi
+
+#: Disturbance fields, in sampling order, with the defaults every system shares.
+DISTURBANCE_FIELDS = (
+    "amplitude", "omega", "phase", "t_on", "duration", "bias",
+    "delta2_amp", "delta2_omega", "delta4_amp", "delta4_omega",
+)  # fmt: skip
+_COMMON_DEFAULTS = {
+    "omega": (0.5, 5.0),
+    "phase": (0.0, _TWO_PI),
+    "t_on": (15.0, 25.0),
+    "duration": (5.0, 10.0),
+    "delta2_omega": (0.5, 5.0),
+    "delta4_omega": (0.5, 5.0),
+}
+_NONNEGATIVE = {"amplitude", "omega", "t_on", "duration", "delta2_amp", "delta2_omega",
+                "delta4_amp", "delta4_omega"}  # fmt: skip
+
+
+def _system_cls(system: Any) -> type[System]:
+    if system is None:
+        return system_class(DEFAULT_SYSTEM)
+    if isinstance(system, str):
+        return system_class(system)
+    return system if isinstance(system, type) else type(system)
+
+
+def range_names(system: Any = None) -> tuple[str, ...]:
+    """Every range name of ``system``, in sampling order."""
+    cls = _system_cls(system)
+    return (
+        tuple(f"{s}0" for s in cls.state_names)
+        + DISTURBANCE_FIELDS
+        + tuple(e.name for e in cls.errors)
+        + tuple(f"noise_{s}" for s in cls.state_names)
+    )
+
+
+def default_ranges(system: Any = None) -> dict[str, Range]:
+    """The default ranges of ``system``: the system's own, then the shared ones; noise off."""
+    cls = _system_cls(system)
+    out = {}
+    for name in range_names(cls):
+        if name in cls.ranges:
+            out[name] = tuple(cls.ranges[name])
+        elif name in _COMMON_DEFAULTS:
+            out[name] = _COMMON_DEFAULTS[name]
+        else:
+            out[name] = (0.0, 0.0)
+    return out
+
+
+class ScenarioRanges:
+    """Uniform sampling ranges ``(low, high)`` for every scenario field of one system;
+    ``low == high`` fixes the value. Missing fields keep the system's defaults (for the
+    cart-pendulum they contain the paper's case: θ0 = 0.5 rad, 0.3 cos t N on [20, 30] s,
+    nominal plant). Immutable; fields read as attributes (``ranges.theta0``).
+
+    Args:
+        system: a :class:`~bsmc_jax.System`, its class or its name (default: cart-pole).
+        **ranges: ``name=(low, high)`` overrides.
+
+    Raises:
+        ValueError: naming the first invalid field (unknown name, low > high, a negative
+            amplitude, frequency, time or noise, a scale ≤ 0, an initial state outside the
+            law's domain).
+    """
+
+    __slots__ = ("_system", "_values")
+
+    def __init__(self, system: Any = None, **ranges: Range) -> None:
+        cls = _system_cls(system)
+        values = default_ranges(cls)
+        unknown = sorted(set(ranges) - set(values))
+        if unknown:
+            raise ValueError(f"unknown range '{unknown[0]}' for {cls.name}")
+        for k, v in ranges.items():
+            values[k] = tuple(v) if isinstance(v, list | tuple) else v
+        object.__setattr__(self, "_system", cls)
+        object.__setattr__(self, "_values", values)
+        validate_ranges(self)
+
+    @property
+    def system(self) -> type[System]:
+        return self._system
+
+    @property
+    def values(self) -> dict[str, Range]:
+        return dict(self._values)
+
+    def __getattr__(self, name: str) -> Range:
+        try:
+            return object.__getattribute__(self, "_values")[name]
+        except KeyError:
+            raise AttributeError(name) from None
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        raise AttributeError("ScenarioRanges is immutable")
+
+    def __eq__(self, other: object) -> bool:
+        return (
+            isinstance(other, ScenarioRanges)
+            and self._system is other._system
+            and self._values == other._values
+        )
+
+    def __hash__(self) -> int:
+        return hash((self._system.name, tuple(self._values.items())))
+
+    def __repr__(self) -> str:
+        return f"ScenarioRanges({self._system.name!r}, {self._values})"
+
+    def replace(self, **ranges: Range) -> ScenarioRanges:
+        return ScenarioRanges(self._system, **(self._values | ranges))
+
+    def to_json(self) -> dict[str, list[float]]:
+        return {k: [float(a) for a in v] for k, v in self._values.items()}
+
+
+def validate_ranges(r: ScenarioRanges) -> None:
+    """Raise ``ValueError`` naming the first invalid field."""
+    cls = r.system
+    nonneg = _NONNEGATIVE | {f"noise_{s}" for s in cls.state_names}
+    nonneg |= {e.name for e in cls.errors if e.kind == "add"}
+    positive = {e.name for e in cls.errors if e.kind == "scale"}
+    for name, v in r.values.items():
+        if not isinstance(v, tuple | list) or len(v) != 2:
+            raise ValueError(f"range '{name}' must be a pair [low, high], got {v!r}")
+        lo, hi = v
+        for x in (lo, hi):
+            if isinstance(x, bool) or not isinstance(x, int | float) or not math.isfinite(x):
+                raise ValueError(f"range '{name}' must hold two finite numbers, got {list(v)!r}")
+        if lo > hi:
+            raise ValueError(f"range '{name}': low {lo} > high {hi}")
+        if name in nonneg and lo < 0:
+            raise ValueError(f"range '{name}' must be >= 0, got low {lo}")
+        if name in positive and lo <= 0:
+            raise ValueError(f"range '{name}' must be > 0, got low {lo}")
+    for s, (dlo, dhi) in zip(cls.state_names, cls.domain, strict=True):
+        lo, hi = r.values[f"{s}0"]
+        if lo <= dlo or hi >= dhi:
+            raise ValueError(
+                f"range '{s}0' {[lo, hi]} reaches the edge of the law's domain "
+                f"({_fmt_bound(dlo)}, {_fmt_bound(dhi)})"
+            )
+
+
+def _fmt_bound(v: float) -> str:
+    if abs(abs(v) - 0.5 * math.pi) < 1e-12:
+        return "-π/2" if v < 0 else "π/2"
+    return f"{v:g}"
+
+
+def parse_ranges(doc: Any, source: str = "ranges", system: Any = None) -> ScenarioRanges:
+    """Ranges from a JSON object ``{"field": [low, high], ...}``; missing fields keep their
+    defaults. Raises ``ValueError`` naming the source and the field."""
+    if not isinstance(doc, dict):
+        raise ValueError(f"{source}: top level must be a JSON object")
+    values = {}
+    for k, v in doc.items():
+        if not isinstance(v, list | tuple):
+            raise ValueError(f"{source}: range '{k}' must be a pair [low, high], got {v!r}")
+        values[k] = tuple(v)
+    try:
+        return ScenarioRanges(system, **values)
+    except ValueError as e:
+        raise ValueError(f"{source}: {e}") from None
+
+
+def load_ranges(path: str | os.PathLike, system: Any = None) -> ScenarioRanges:
+    """Read ranges from a JSON file (see :func:`parse_ranges`)."""
+    source = f"ranges file {os.fspath(path)}"
+    return parse_ranges(read_json(path, source, ValueError), source, system)
+
+
+def sample_scenarios(
+    key: jax.Array, n: int, ranges: ScenarioRanges | None = None, dtype: Any = None
+) -> Scenario:
+    """Draw ``n`` scenarios uniformly from ``ranges`` (default: the cart-pendulum's).
+
+    Every field has its own stream (``fold_in(key, field index)``): the same key and ``n``
+    give the same batch, and a new range for one field leaves the others' draws unchanged.
+    Each scenario also gets its own measurement-noise key.
+
+    Args:
+        key: a PRNG key (``jax.random.key(seed)``).
+        n: batch size, ≥ 1.
+        ranges: sampling ranges (they name their system).
+        dtype: floating dtype of the leaves (default: JAX's default float).
+
+    Returns:
+        A :class:`Scenario` whose leaves have a leading axis of size ``n``.
+    """
+    if not isinstance(n, int) or n < 1:
+        raise ValueError(f"n must be a positive integer, got {n!r}")
+    ranges = ScenarioRanges() if ranges is None else ranges
+    cls = ranges.system
+    dtype = jnp.zeros(()).dtype if dtype is None else jnp.dtype(dtype)
+    names = list(range_names(cls))
+
+    def draw(name: str, shape: tuple[int, ...] = ()) -> jax.Array:
+        lo, hi = getattr(ranges, name)
+        k = jax.random.fold_in(key, names.index(name))
+        u = jax.random.uniform(k, (n, *shape), dtype)
+        return jnp.asarray(lo, dtype) + (hi - lo) * u
+
+    def phases(i: int) -> jax.Array:
+        k = jax.random.fold_in(key, len(names) + i)
+        return _TWO_PI * jax.random.uniform(k, (n, N_DELTA_TERMS), dtype)
+
+    t_on = draw("t_on")
+    keys = jax.random.split(jax.random.fold_in(key, len(names) + 2), n)
+    return Scenario(
+        x0=jnp.stack([draw(f"{s}0") for s in cls.state_names], axis=1),
+        amplitude=draw("amplitude"),
+        omega=draw("omega"),
+        phase=draw("phase"),
+        t_on=t_on,
+        t_off=t_on + draw("duration"),
+        bias=draw("bias"),
+        errors={e.name: draw(e.name) for e in cls.errors},
+        delta2_amp=draw("delta2_amp", (N_DELTA_TERMS,)),
+        delta2_omega=draw("delta2_omega", (N_DELTA_TERMS,)),
+        delta2_phase=phases(0),
+        delta4_amp=draw("delta4_amp", (N_DELTA_TERMS,)),
+        delta4_omega=draw("delta4_omega", (N_DELTA_TERMS,)),
+        delta4_phase=phases(1),
+        noise_std=jnp.stack([draw(f"noise_{s}") for s in cls.state_names], axis=1),
+        key=jax.random.key_data(keys),
+    )

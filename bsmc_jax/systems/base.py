@@ -1,0 +1,273 @@
+"""The ``System`` interface: everything the pipeline needs to know about one underactuated plant.
+
+A system is a registered pytree (a frozen dataclass) whose only array leaf is its parameter
+record ``params``; everything else about it (names, units, outputs, default ranges, default
+gains, bounds) is class-level metadata. The law, the simulator, the scenarios, the metrics, the
+objective, the tuner, the gains file and the CLI take a ``System`` and never look inside one:
+adding a system is one module in ``bsmc_jax/systems/`` plus its tests (see
+``docs/add_a_system.md``).
+
+A system must have a *regular form* (paper §3, eq. 6) with coordinates
+``ξ = (y1, y2, z1, z2)``::
+
+    ẏ1 = y2        ẏ2 = f(ξ) + δ2                      (no input in the y2 drift)
+    ż1 = z2        ż2 = F2(ξ) + G2(ξ) U + δ4
+
+and a *virtual control* ``z1* = κ(ξ, v, ẑ2)``: the ``z1`` that makes the ``y2`` drift equal a
+demanded ``v`` (exactly, or as close as the system allows, e.g. saturated), where ``ẑ2`` is the
+value of ``z2`` the law uses inside it (the current ``z2`` frozen, or 0; see :class:`~bsmc_jax.BSMC`).
+"""
+
+from __future__ import annotations
+
+import abc
+import dataclasses
+import math
+from typing import Any, ClassVar
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+from jax.typing import ArrayLike
+
+
+@dataclasses.dataclass(frozen=True)
+class Output:
+    """A named output that metrics, the objective, plots and tables use.
+
+    Attributes:
+        name: metric name (``"pendulum"`` gives the columns ``pendulum.settling_time``, ...).
+        state: index of the state it reads (the error is the state itself: regulation to 0).
+        unit: its unit, e.g. ``"rad"``.
+        band: default absolute settling band ``b_abs`` in that unit.
+        label: words for plots and tables, e.g. ``"rod angle θ"``.
+    """
+
+    name: str
+    state: int
+    unit: str
+    band: float
+    label: str
+
+
+@dataclasses.dataclass(frozen=True)
+class ParamError:
+    """A plant-parameter error that scenarios may apply (the controller never knows it).
+
+    Attributes:
+        name: scenario field name, e.g. ``"M_scale"`` or ``"b_c"``.
+        param: the parameter of ``params`` it changes.
+        kind: ``"scale"`` (true = nominal × value, value > 0, neutral 1) or ``"add"``
+            (true = nominal + value, value ≥ 0, neutral 0).
+        unit: unit of the value (``"–"`` for a scale).
+        doc: words for docs and ``--help``.
+    """
+
+    name: str
+    param: str
+    kind: str
+    unit: str
+    doc: str
+
+    @property
+    def neutral(self) -> float:
+        return 1.0 if self.kind == "scale" else 0.0
+
+
+@dataclasses.dataclass(frozen=True)
+class Disturbance:
+    """A preset external force/torque ``A cos(ω t + φ)`` on ``[t_on, t_off]``."""
+
+    amplitude: float = 0.0
+    omega: float = 1.0
+    phase: float = 0.0
+    t_on: float = math.inf
+    t_off: float = math.inf
+    doc: str = "no disturbance"
+
+
+NO_DISTURBANCE = Disturbance()
+
+
+class System(abc.ABC):
+    """A system the BSMC law can control, and the pipeline can simulate, measure and tune.
+
+    Subclasses are registered frozen dataclasses with one field, ``params``; the class
+    attributes below describe them. Methods are written for one state (shape ``(n,)``);
+    batch with ``jax.vmap``.
+
+    Class attributes:
+        name: the system's name (``--system``, the gains file's ``"system"`` field).
+        title: words for headers, e.g. ``"cart-pendulum"``.
+        state_names, state_units: one per state; CSV columns and CLI options follow them.
+        input_name, input_unit: the actuator input, e.g. ``("u", "N")``.
+        outputs: the :class:`Output` s metrics are computed for (first = the primary one).
+        errors: the :class:`ParamError` s scenarios may apply.
+        param_names: the parameters written to the gains file's ``plant`` block.
+        bounds: default divergence bound per state (``|x_i| ≥ bound`` diverges; ``inf`` none).
+        domain: per state, the open interval ``(lo, hi)`` where the law is defined.
+        default_x0: the default initial state.
+        disturbances: named disturbance presets; the first is the default.
+        default_eta, default_gamma: default gains.
+        default_variant: default law variant.
+        ranges: default sampling ranges of the system-specific scenario fields and of the
+            disturbance force (names as in ``ScenarioRanges``).
+        lqr_q, lqr_r: default LQR weights (state and input).
+        tune_u_max: actuator limit ``bsmc tune`` assumes by default [input unit].
+    """
+
+    name: ClassVar[str]
+    title: ClassVar[str]
+    state_names: ClassVar[tuple[str, ...]]
+    state_units: ClassVar[tuple[str, ...]]
+    state_labels: ClassVar[tuple[str, ...]]
+    input_name: ClassVar[str] = "u"
+    input_unit: ClassVar[str] = "N"
+    input_label: ClassVar[str] = "control input u"
+    outputs: ClassVar[tuple[Output, ...]]
+    errors: ClassVar[tuple[ParamError, ...]]
+    param_names: ClassVar[tuple[str, ...]]
+    bounds: ClassVar[tuple[float, ...]]
+    domain: ClassVar[tuple[tuple[float, float], ...]]
+    default_x0: ClassVar[tuple[float, ...]]
+    disturbances: ClassVar[dict[str, Disturbance]]
+    default_eta: ClassVar[tuple[float, ...]]
+    default_gamma: ClassVar[tuple[float, ...]]
+    default_variant: ClassVar[str] = "paper"
+    ranges: ClassVar[dict[str, tuple[float, float]]]
+    lqr_q: ClassVar[tuple[float, ...]]
+    lqr_r: ClassVar[float] = 1.0
+    tune_u_max: ClassVar[float] = 30.0
+
+    params: Any
+
+    # --- physical model -------------------------------------------------------------------
+
+    @abc.abstractmethod
+    def dynamics(
+        self, x: ArrayLike, force: ArrayLike, delta2: ArrayLike = 0.0, delta4: ArrayLike = 0.0
+    ) -> Array:
+        """``ẋ = f(x, u, w)``: ``force`` is the total input on the actuated coordinate (control
+        plus disturbance); ``δ2``, ``δ4`` add to ``ẏ2`` and ``ż2`` of the regular form."""
+
+    def perturbed(self, errors: dict[str, ArrayLike]) -> System:
+        """The same system with the scenario's parameter errors applied (missing = neutral)."""
+        new = {}
+        for err in self.errors:
+            v = errors.get(err.name, err.neutral)
+            old = getattr(self.params, err.param)
+            new[err.param] = old * v if err.kind == "scale" else old + v
+        return dataclasses.replace(self, params=dataclasses.replace(self.params, **new))
+
+    # --- regular form ---------------------------------------------------------------------
+
+    @abc.abstractmethod
+    def to_regular(self, x: ArrayLike) -> Array:
+        """Physical state ``x`` → regular coordinates ``ξ = (y1, y2, z1, z2)``."""
+
+    @abc.abstractmethod
+    def from_regular(self, xi: ArrayLike) -> Array:
+        """Inverse of :meth:`to_regular`."""
+
+    @abc.abstractmethod
+    def y2_drift(self, xi: Any) -> Array:
+        """``f(ξ)``: the nominal ``ẏ2`` (it contains no input)."""
+
+    @abc.abstractmethod
+    def virtual_control(self, xi: Any, v: Array, z2_hat: Array) -> Array:
+        """``z1*``: the ``z1`` whose ``y2`` drift (with ``z2 = ẑ2``) is the demanded ``v``."""
+
+    @abc.abstractmethod
+    def F2(self, xi: Any) -> Array:
+        """Drift of ``ż2``."""
+
+    @abc.abstractmethod
+    def G2(self, xi: Any) -> Array:
+        """Input gain of ``ż2``: ``ż2 = F2 + G2·U``."""
+
+    @abc.abstractmethod
+    def input_from_U(self, xi: Any, U: Array) -> Array:
+        """Physical input that realises the regular-form input ``U``."""
+
+    def in_domain(self, x: Array) -> Array:
+        """Boolean: is ``x`` finite and inside the law's domain (:attr:`domain`)?"""
+        ok = jnp.all(jnp.isfinite(x))
+        for i, (lo, hi) in enumerate(self.domain):
+            if lo > -math.inf:
+                ok = ok & (x[i] > lo)
+            if hi < math.inf:
+                ok = ok & (x[i] < hi)
+        return ok
+
+    def drift(self, xi: Any) -> Array:
+        """Nominal regular-form vector field at ``U = 0`` (δ = 0)."""
+        return jnp.stack([xi[1], self.y2_drift(xi), xi[3], self.F2(xi)])
+
+    def input_direction(self, xi: Any) -> Array:
+        """``∂ξ̇/∂U``: the vector field is ``drift(ξ) + input_direction(ξ)·U``."""
+        zero = jnp.zeros_like(xi[0])
+        return jnp.stack([zero, zero, zero, self.G2(xi)])
+
+    # --- derived metadata -----------------------------------------------------------------
+
+    @classmethod
+    def state_index(cls, name: str) -> int:
+        return cls.state_names.index(name)
+
+    @classmethod
+    def output(cls, name: str) -> Output:
+        for o in cls.outputs:
+            if o.name == name:
+                return o
+        raise KeyError(name)
+
+    @classmethod
+    def bounded_states(cls) -> tuple[int, ...]:
+        """Indices of the states with a finite default divergence bound."""
+        return tuple(i for i, b in enumerate(cls.bounds) if math.isfinite(b))
+
+    @classmethod
+    def default_scenario_kwargs(cls, disturbance: str | None = None) -> dict[str, Any]:
+        """Fields of the default :class:`~bsmc_jax.Scenario` (initial state and force)."""
+        name = next(iter(cls.disturbances)) if disturbance is None else disturbance
+        if name not in cls.disturbances:
+            raise ValueError(
+                f"unknown disturbance preset {name!r} for {cls.name}; "
+                f"expected one of {tuple(cls.disturbances)}"
+            )
+        d = cls.disturbances[name]
+        return dict(
+            x0=np.asarray(cls.default_x0, np.float64),
+            amplitude=d.amplitude,
+            omega=d.omega,
+            phase=d.phase,
+            t_on=d.t_on,
+            t_off=d.t_off,
+            errors={e.name: e.neutral for e in cls.errors},
+            noise_std=np.zeros(len(cls.state_names)),
+        )
+
+    def param_values(self) -> dict[str, float]:
+        """The ``plant`` block of the gains file: named parameters as floats."""
+        return {k: float(getattr(self.params, k)) for k in self.param_names}
+
+    @classmethod
+    def from_param_values(cls, values: dict[str, float]) -> System:
+        return cls(params=dataclasses.replace(cls().params, **values))
+
+    def linearize(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(A, B)`` of the plant at ``x = 0``, ``u = 0`` (float64, by ``jax.jacfwd``)."""
+        with jax.enable_x64(True):
+            P = jax.tree.map(lambda v: jnp.asarray(v, jnp.float64), self)
+            x0 = jnp.zeros(len(self.state_names), jnp.float64)
+            u0 = jnp.zeros((), jnp.float64)
+            A = jax.jacfwd(lambda x: P.dynamics(x, u0))(x0)
+            B = jax.jacfwd(lambda u: P.dynamics(x0, u))(u0)
+        return np.asarray(A), np.asarray(B).reshape(-1, 1)
+
+
+def unstack(v: Array) -> tuple[Array, Array, Array, Array]:
+    """A 4-vector as four scalars, so that XLA sees one value of each coordinate (and computes
+    each ``sin``/``cos`` of it once) instead of slices of many different stacked arrays."""
+    return v[0], v[1], v[2], v[3]
