@@ -9,32 +9,49 @@ import pytest
 
 from bsmc_jax import (
     BSMC,
+    LQR,
+    SMC,
+    CartPole,
     CartPoleParams,
-    cart_pole_dynamics,
+    linearize,
+    lqr_gain,
     paper_scenario,
     sample_scenarios,
     simulate,
     simulate_batch,
+    smc_surface,
     trajectory_metrics,
 )
-from bsmc_jax._baselines import LQR, LQR_Q, LQR_R, SMC, linearize, lqr_gain, smc_surface
+
+LQR_Q, LQR_R = CartPole.lqr_q, CartPole.lqr_r
 
 
 @pytest.mark.parametrize(
     "params", [CartPoleParams(), CartPoleParams(M=2.0, l=0.3, b_c=0.1, b_p=0.01)]
 )
-def test_linearisation_equals_the_jacobian_of_the_plant(params):
-    A, B = linearize(params)
-    x0, u0 = jnp.zeros(4), jnp.zeros(())
-    np.testing.assert_allclose(
-        A, jax.jacfwd(lambda x: cart_pole_dynamics(params, x, u0))(x0), rtol=1e-13, atol=1e-14
+def test_linearisation_equals_the_closed_form(params):
+    """``linearize`` (AD of the plant) against the linearisation derived by hand (on purpose
+    independent of the library's code)::
+
+        ρ0 = 4/3 (M+m) − m
+        p̈ ≈ (4/3 (u − b_c ṗ) − m g θ + b_p θ̇ / l) / ρ0
+        θ̈ ≈ ((M+m) (g θ − b_p θ̇ / (m l)) − (u − b_c ṗ)) / (l ρ0)
+    """
+    A, B = linearize(CartPole(params))
+    M, m, l, g = (float(v) for v in (params.M, params.m, params.l, params.g))
+    b_c, b_p = float(params.b_c), float(params.b_p)
+    r0 = 4.0 / 3.0 * (M + m) - m
+    A_ref = np.array(
+        [
+            [0.0, 1.0, 0.0, 0.0],
+            [0.0, -4.0 / 3.0 * b_c / r0, -m * g / r0, b_p / (l * r0)],
+            [0.0, 0.0, 0.0, 1.0],
+            [0.0, b_c / (l * r0), (M + m) * g / (l * r0), -(M + m) * b_p / (m * l * l * r0)],
+        ]
     )
-    np.testing.assert_allclose(
-        B.ravel(),
-        jax.jacfwd(lambda u: cart_pole_dynamics(params, x0, u))(u0),
-        rtol=1e-13,
-        atol=1e-14,
-    )
+    B_ref = np.array([[0.0], [4.0 / 3.0 / r0], [0.0], [-1.0 / (l * r0)]])
+    np.testing.assert_allclose(A, A_ref, rtol=1e-13, atol=1e-14)
+    np.testing.assert_allclose(B, B_ref, rtol=1e-13, atol=1e-14)
 
 
 def test_lqr_gain_matches_scipy_and_python_control():
@@ -69,7 +86,7 @@ def test_baselines_stabilise_the_nominal_plant_from_0_2(ctrl):
     assert not bool(traj.diverged)
     assert np.max(np.abs(np.asarray(traj.x[-1]))) < 5e-3
     m = trajectory_metrics(traj, paper_scenario(0.2, disturbance="none"))
-    assert np.isfinite(m.pendulum.settling_time) and np.isfinite(m.cart.settling_time)
+    assert np.isfinite(m["pendulum"].settling_time) and np.isfinite(m["cart"].settling_time)
 
 
 def test_every_controller_runs_through_simulate_batch_and_the_metrics():
@@ -82,5 +99,5 @@ def test_every_controller_runs_through_simulate_batch_and_the_metrics():
         m = trajectory_metrics(simulate(ctrl, one, T=4.0, dt=1e-2), one)
         np.testing.assert_allclose(res.metrics.input.energy[1], m.input.energy, rtol=1e-10)
         np.testing.assert_allclose(
-            res.metrics.pendulum.peak_abs[1], m.pendulum.peak_abs, rtol=1e-10
+            res.metrics["pendulum"].peak_abs[1], m["pendulum"].peak_abs, rtol=1e-10
         )

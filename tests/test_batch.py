@@ -1,5 +1,6 @@
 """Batches (SPEC §4–§6): sampler, streaming metrics, vmap vs single runs, sharding, divergence."""
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -92,7 +93,7 @@ def test_samples_respect_ranges():
     assert th.min() >= 0.1 and th.max() <= 0.2 and th.std() > 0.02
     np.testing.assert_allclose(s.amplitude, 0.3)
     assert np.all(np.asarray(s.t_off) >= np.asarray(s.t_on))
-    assert 0.9 <= np.asarray(s.M_scale).min() and np.asarray(s.M_scale).max() <= 1.1
+    assert 0.9 <= np.asarray(s.errors["M_scale"]).min() and np.asarray(s.errors["M_scale"]).max() <= 1.1
 
 
 def test_default_ranges_contain_the_paper_case():
@@ -103,7 +104,10 @@ def test_default_ranges_contain_the_paper_case():
 
 
 def test_unstable_scenarios_are_reported_and_statistics_stay_finite(scenarios):
-    wild = Scenario(x0=np.array([0.0, 0.0, 0.2, 0.0]), amplitude=900.0, omega=3.0, t_on=0.0)
+    first = jax.tree.map(lambda a: np.asarray(a)[0], scenarios)
+    wild = dataclasses.replace(
+        first, x0=np.array([0.0, 0.0, 0.2, 0.0]), amplitude=900.0, omega=3.0, t_on=0.0
+    )
     mixed = jax.tree.map(
         lambda a, w: np.concatenate([np.asarray(a)[:3], np.asarray(w)[None]]), scenarios, wild
     )

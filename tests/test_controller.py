@@ -158,11 +158,7 @@ def test_continuous_mode_matches_scipy_dop853(variant):
         t_on=0.0,
         t_off=100.0,
         bias=0.05,
-        M_scale=1.1,
-        m_scale=0.9,
-        l_scale=1.05,
-        b_c=0.1,
-        b_p=0.01,
+        errors={"M_scale": 1.1, "m_scale": 0.9, "l_scale": 1.05, "b_c": 0.1, "b_p": 0.01},
     )
     ctrl = BSMC(variant=variant)
     traj = simulate(ctrl, scen, T=10.0, dt=1e-3, mode="continuous", decimate=100)

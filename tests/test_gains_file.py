@@ -8,6 +8,8 @@ import numpy as np
 import pytest
 
 from bsmc_jax import (
+    SYSTEMS,
+    CartPole,
     CartPoleParams,
     Gains,
     GainsFile,
@@ -35,7 +37,7 @@ def test_round_trip(tmp_path):
         variant="exact",
         switching="sat",
         epsilon=0.02,
-        plant=CartPoleParams(M=1.2, m=0.2, l=0.4, g=9.81),
+        plant=CartPole(CartPoleParams(M=1.2, m=0.2, l=0.4, g=9.81)),
         metrics={"validation": {"settling_time": float("nan"), "success": 1.0}},
         provenance={"seed": 3},
     )
@@ -45,10 +47,11 @@ def test_round_trip(tmp_path):
     np.testing.assert_array_equal(back.gains.eta, gf.gains.eta)
     np.testing.assert_array_equal(back.gains.gamma, gf.gains.gamma)
     assert (back.variant, back.switching, back.epsilon) == ("exact", "sat", 0.02)
-    assert back.plant.l == 0.4 and back.plant.g == 9.81
+    assert back.plant.params.l == 0.4 and back.plant.params.g == 9.81
     assert back.metrics["validation"]["settling_time"] is None  # NaN is written as null
     assert back.provenance == {"seed": 3}
-    assert json.loads(path.read_text())["schema"] == "bsmc-gains/1"
+    doc = json.loads(path.read_text())
+    assert doc["schema"] == "bsmc-gains/2" and doc["system"] == "cart-pole"
     assert os.listdir(tmp_path) == ["g.json"]
 
 
@@ -138,3 +141,51 @@ def test_failed_write_keeps_previous_file(tmp_path, monkeypatch):
         save_gains_file(path, GainsFile(epsilon=0.5))
     assert path.read_text() == before
     assert os.listdir(tmp_path) == ["g.json"]
+
+
+@pytest.mark.parametrize("name", list(SYSTEMS))
+def test_round_trip_every_system(tmp_path, name):
+    """Each system's default gains file survives a save/load with its name, parameters,
+    gains and variant."""
+    system = SYSTEMS[name]()
+    gf = GainsFile.for_system(system, u_max=7.5)
+    path = tmp_path / f"{name}.json"
+    save_gains_file(path, gf)
+    back = load_gains_file(path)
+    assert back.system == name and type(back.plant) is type(system)
+    assert back.plant.param_values() == system.param_values()
+    np.testing.assert_array_equal(back.gains.eta, system.default_eta)
+    np.testing.assert_array_equal(back.gains.gamma, system.default_gamma)
+    assert back.variant == system.default_variant and back.u_max == 7.5
+    assert set(json.loads(path.read_text())["plant"]) == set(system.param_names)
+
+
+def test_schema_1_files_load_as_the_cart_pendulum(tmp_path):
+    doc = _doc()
+    doc["schema"] = "bsmc-gains/1"
+    del doc["system"]
+    path = tmp_path / "v1.json"
+    path.write_text(json.dumps(doc))
+    back = load_gains_file(path)
+    assert back.system == "cart-pole" and back.plant.params.l == 0.5
+    np.testing.assert_array_equal(back.gains.eta, Gains().eta)
+
+
+@pytest.mark.parametrize(
+    "change, match",
+    [
+        (lambda d: d.update(system="boat"), "field 'system' must be one of"),
+        (lambda d: d.pop("system"), "missing field 'system'"),
+        (lambda d: d.update(system="crane"), "missing field 'plant.g'|unknown field"),
+        (lambda d: d.update(system="tora"), "unknown field 'plant.g'"),
+    ],
+)
+def test_system_field_is_validated(tmp_path, change, match):
+    doc = _doc()
+    change(doc)
+    if doc.get("system") == "crane":
+        doc["plant"].pop("g")
+    path = tmp_path / "g.json"
+    path.write_text(json.dumps(doc))
+    with pytest.raises(GainsFileError, match=match):
+        load_gains_file(path)

@@ -81,8 +81,8 @@ def test_trajectory_metrics_use_the_force_windows():
     t = np.asarray(traj.t)
     th = np.asarray(traj.x[:, 2])
     transient = signal_metrics(t[t < 20], th[t < 20])
-    np.testing.assert_allclose(m.pendulum.settling_time, transient.settling_time)
-    np.testing.assert_allclose(m.pendulum_disturbance.peak_abs, np.max(np.abs(th[t >= 20])))
+    np.testing.assert_allclose(m["pendulum"].settling_time, transient.settling_time)
+    np.testing.assert_allclose(m.disturbance_of("pendulum").peak_abs, np.max(np.abs(th[t >= 20])))
     np.testing.assert_allclose(m.input.energy, np.sum(np.asarray(traj.u[:-1]) ** 2) * 1e-2)
-    assert float(m.pendulum.overshoot) == pytest.approx(0.5)
-    assert 0 < float(m.pendulum.settling_time) < 20
+    assert float(m["pendulum"].overshoot) == pytest.approx(0.5)
+    assert 0 < float(m["pendulum"].settling_time) < 20

@@ -62,7 +62,7 @@ def test_uncontrolled_plant_conserves_energy(theta0):
     x0 = jnp.array([0.1, 0.2, theta0, 0.5])
 
     def step(x, _):
-        x = rk4_step(lambda t, x: cart_pole_dynamics(params, x, 0.0), 0.0, x, 1e-3)
+        x = rk4_step(lambda t, x, c: cart_pole_dynamics(params, x, 0.0), 0.0, x, 1e-3)
         return x, total_energy(params, x)
 
     _, energies = jax.lax.scan(step, x0, None, length=5000)

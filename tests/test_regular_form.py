@@ -4,14 +4,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from bsmc_jax import CartPoleParams, CartPoleRegularForm, cart_pole_dynamics
+from bsmc_jax import CartPoleParams, CartPole, cart_pole_dynamics
 
 RNG = np.random.default_rng(1)
 STATES = RNG.uniform([-3, -3, -1.5, -6], [3, 3, 1.5, 6], size=(200, 4))
 
 
 def test_round_trip():
-    rf = CartPoleRegularForm()
+    rf = CartPole()
     back = jax.vmap(lambda x: rf.from_regular(rf.to_regular(x)))(jnp.asarray(STATES))
     np.testing.assert_allclose(back, STATES, rtol=0, atol=1e-12)
     xi = jax.vmap(rf.to_regular)(jnp.asarray(STATES))
@@ -21,13 +21,13 @@ def test_round_trip():
 
 def _regular_rates(params, x, u):
     """ξ̇ through the physical plant: d/dt to_regular(x(t)) by the chain rule (jvp)."""
-    rf = CartPoleRegularForm(params)
+    rf = CartPole(params)
     return jax.jvp(rf.to_regular, (x,), (cart_pole_dynamics(params, x, u),))[1]
 
 
 def test_y_ddot_is_independent_of_u_and_matches_the_regular_form():
     params = CartPoleParams()
-    rf = CartPoleRegularForm(params)
+    rf = CartPole(params)
     for x in STATES[:50]:
         x = jnp.asarray(x)
         xi = rf.to_regular(x)
@@ -61,7 +61,7 @@ def test_paper_sign_typo_would_break_the_regular_form():
         return good.at[1].add(-2 * (4 / 3) * U / r)
 
     params = CartPoleParams()
-    rf = CartPoleRegularForm(params)
+    rf = CartPole(params)
     x = jnp.array([0.0, 0.0, 0.3, 0.1])
     a = jax.jvp(rf.to_regular, (x,), (typo_dynamics(params, x, 0.0),))[1][1]
     b = jax.jvp(rf.to_regular, (x,), (typo_dynamics(params, x, 10.0),))[1][1]
@@ -71,7 +71,7 @@ def test_paper_sign_typo_would_break_the_regular_form():
 def test_deltas_enter_the_regular_form_as_specified():
     """δ2 adds to ẏ2 and δ4 to θ̇2 (SPEC §4), through the physical plant's p̈, θ̈."""
     params = CartPoleParams()
-    rf = CartPoleRegularForm(params)
+    rf = CartPole(params)
     for x in STATES[:20]:
         x = jnp.asarray(x)
 

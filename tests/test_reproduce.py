@@ -57,9 +57,9 @@ def test_table_values_equal_the_metrics_of_the_same_runs(reproduced):
     ):
         m = trajectory_metrics(simulate(ctrl, scen, T=3.0, dt=0.01, u_max=u_max), scen)
         for spec, value in (
-            ("Settling time [s] (pendulum θ [rad])", m.pendulum.settling_time),
-            ("Peak overshoot (cart p [m])", m.cart.overshoot),
-            ("Rise time [s] (cart p [m])", m.cart.rise_time),
+            ("Settling time [s] (pendulum θ [rad])", m["pendulum"].settling_time),
+            ("Peak overshoot (cart p [m])", m["cart"].overshoot),
+            ("Rise time [s] (cart p [m])", m["cart"].rise_time),
             ("Energy Σu²dt [N²·s]", m.input.energy),
             ("Total variation of u [N]", m.input.total_variation),
         ):

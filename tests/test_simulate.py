@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from bsmc_jax import BSMC, CartPoleParams, Gains, Scenario, num_steps, paper_scenario, simulate
+from bsmc_jax import BSMC, CartPole, Gains, Limits, Scenario, num_steps, paper_scenario, simulate
 
 T, DT = 2.0, 1e-2
 
@@ -120,7 +120,8 @@ def test_library_import_leaves_jax_config_alone():
         (dict(mode="fast"), "unknown mode"),
         (dict(decimate=0), "decimate"),
         (dict(T=float("nan")), "finite"),
-        (dict(theta_max=2.0), "theta_max"),
+        (dict(limits=Limits(bounds={"theta": 2.0})), "theta_max"),
+        (dict(limits=Limits(bounds={"thetta": 1.0})), "not a state of cart-pole"),
     ],
 )
 def test_bad_settings_raise(kwargs, match):
@@ -168,7 +169,7 @@ def test_sinusoids_advanced_by_rotation_match_direct_evaluation():
     40 000 steps they still equal cos(ωt + α), and forcing() equals force()/deltas()."""
     import dataclasses
 
-    from bsmc_jax._simulate import Features, closed_loop
+    from bsmc_jax import Features, closed_loop
 
     sc = dataclasses.replace(
         paper_scenario(0.3),
@@ -187,8 +188,8 @@ def test_sinusoids_advanced_by_rotation_match_direct_evaluation():
     init, step, _ = closed_loop(
         BSMC(),
         sc,
-        CartPoleParams(),
-        (jnp.inf, 1.4, 50.0, 1e-3),
+        CartPole(),
+        Limits(),
         dt=1e-3,
         mode="sampled",
         features=Features(deltas=True, noise=False),
