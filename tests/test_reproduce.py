@@ -19,8 +19,8 @@ from bsmc_jax import (
     simulate,
     trajectory_metrics,
 )
-from bsmc_jax._cli import main
-from bsmc_jax._reproduce import FIGURES
+from bsmc_jax.cli import main
+from bsmc_jax.cli.reproduce import FIGURES
 
 SHORT = ["--T", "3", "--dt", "0.01"]
 

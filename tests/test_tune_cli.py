@@ -9,7 +9,7 @@ import sys
 
 import pytest
 
-from bsmc_jax._cli import main
+from bsmc_jax.cli import main
 
 TINY = [
     "--train",
@@ -50,7 +50,7 @@ def test_tune_writes_a_gains_file_whose_metrics_bsmc_batch_reproduces(tuned):
     d, res = tuned
     assert res.returncode == 0, res.stderr
     doc = json.loads((d / "g.json").read_text())
-    assert doc["schema"] == "bsmc-gains/1"
+    assert doc["schema"] == "bsmc-gains/2" and doc["system"] == "cart-pole"
     assert set(doc["metrics"]) == {"initial", "train", "validation"}
     assert set(doc["metrics"]["initial"]) == {"train", "validation"}
     prov = doc["provenance"]
@@ -136,7 +136,7 @@ def test_resume_from_a_checkpoint_of_other_settings_is_refused(tmp_path, capsys,
     cfg = TuneConfig(steps=3)
     tu = Tuner(cfg)
     best = {"cost": 1.0, "z": [0.0] * 8, "step": 0, "since": 0}
-    save_checkpoint(tmp_path / "ck", cfg, tu.init_state(), best, History([], [], [], [], [], []))
+    save_checkpoint(tmp_path / "ck", cfg, tu.init_state(), best, History([], [], [], [], []))
     assert main(["tune", "--steps", "4", "--checkpoint", "ck", "--resume"]) == 2
     err = capsys.readouterr().err.strip()
     assert "made with other settings" in err and len(err.splitlines()) == 1
