@@ -23,6 +23,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from ..io.files import atomic_write_bytes
+from ..systems import CartPole
 from . import common
 from .common import BadInput
 
@@ -34,6 +35,7 @@ PAPER_TABLE2_BSMC = {
     "Peak time [s]": (0.312, 0.457),
     "Settling time [s]": (0.865, 0.564),
 }
+_P, _THETA = CartPole.state_index("p"), CartPole.state_index("theta")
 CONTROLLER_NAMES = ("bsmc_table1", "bsmc_tuned", "lqr", "smc")
 LABELS = {
     "bsmc_table1": "BSMC, Table 1 gains",
@@ -176,8 +178,8 @@ def _figures(runs: list[Run], disturbance: tuple[float, float]) -> dict[str, byt
             ax.axvspan(t_on, min(t_off, T), color="0.9", zorder=0, label="0.3 cos t N")
 
     for fname, idx, ylabel, title in (
-        ("fig2_cart_position.png", 0, "cart position p [m]", "Fig. 2: cart position"),
-        ("fig3_rod_angle.png", 2, "rod angle θ [rad]", "Fig. 3: rod angle"),
+        ("fig2_cart_position.png", _P, "cart position p [m]", "Fig. 2: cart position"),
+        ("fig3_rod_angle.png", _THETA, "rod angle θ [rad]", "Fig. 3: rod angle"),
     ):
         fig, ax = plt.subplots(figsize=(7.5, 3.8))
         shade(ax)
@@ -185,7 +187,7 @@ def _figures(runs: list[Run], disturbance: tuple[float, float]) -> dict[str, byt
             ax.plot(r.traj.t, r.traj.x[:, idx], styles[r.name], lw=1.2, label=LABELS[r.name])
         ax.set_xlabel("time t [s]")
         ax.set_ylabel(ylabel)
-        ax.set_title(title + f" (θ0 = {float(runs[0].traj.x[0, 2]):g} rad)")
+        ax.set_title(title + f" (θ0 = {float(runs[0].traj.x[0, _THETA]):g} rad)")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
         out[fname] = save(fig)

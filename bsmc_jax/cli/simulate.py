@@ -245,7 +245,7 @@ def run(args: argparse.Namespace, system_cls: Any) -> int:
     jax.block_until_ready(m)
     elapsed = time.perf_counter() - t0
 
-    lead = S.state_names[S.outputs[0].state] if S.name != "cart-pole" else "theta"
+    lead = S.state_names[S.outputs[0].state]
     lead_i = S.state_names.index(lead)
     lead_sym = common.symbol(S.state_labels[lead_i])
     title = f"{label}, {lead_sym}0 = {x0[lead_i]:g} {S.state_units[lead_i]}, disturbance: {disturbance}"
