@@ -48,16 +48,15 @@ def run_config(B: int, T: float, dt: float, mode: str, dtype: str, repeats: int)
         jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp
 
-    from bsmc_jax import BSMC, CartPoleParams, num_steps, sample_scenarios
-    from bsmc_jax._batch import _run_chunk
-    from bsmc_jax._simulate import scenario_features
+    from bsmc_jax import BSMC, CartPole, Limits, num_steps, sample_scenarios, scenario_features
+    from bsmc_jax.sim.batch import _run_chunk
 
     n = num_steps(T, dt)
     scen = sample_scenarios(jax.random.key(0), B, dtype=dtype)
     ctrl = jax.tree.map(lambda v: jnp.asarray(v, dtype), BSMC())
-    plant = jax.tree.map(lambda v: jnp.asarray(v, dtype), CartPoleParams())
-    limits = (jnp.inf, 1.4, 50.0, 1e-3)
-    bands = (0.01, 0.01)
+    plant = jax.tree.map(lambda v: jnp.asarray(v, dtype), CartPole())
+    limits = Limits()
+    bands = None
     kw = dict(n=n, dt=dt, mode=mode, features=scenario_features(scen))
     t0 = time.perf_counter()
     compiled = _run_chunk.lower(ctrl, scen, plant, limits, bands, **kw).compile()
@@ -90,14 +89,14 @@ def run_baselines(B: int, T: float, dt: float, subset: int, ivp_subset: int) -> 
     import jax.numpy as jnp
     from scipy.integrate import solve_ivp
 
-    from bsmc_jax import BSMC, CartPoleParams, cart_pole_dynamics, num_steps, sample_scenarios
-    from bsmc_jax._batch import _run_chunk
-    from bsmc_jax._simulate import Features, _simulate
+    from bsmc_jax import BSMC, CartPole, Features, Limits, num_steps, sample_scenarios
+    from bsmc_jax.sim.batch import _run_chunk
+    from bsmc_jax.sim.loop import _simulate
 
     n = num_steps(T, dt)
     scen = sample_scenarios(jax.random.key(0), B)
-    ctrl, plant = BSMC(), CartPoleParams()
-    limits = (jnp.inf, 1.4, 50.0, 1e-3)
+    ctrl, plant = BSMC(), CartPole()
+    limits = Limits()
     bands = (0.01, 0.01)
     # The sampled scenarios use δ2/δ4; the diffrax and SciPy vector fields below do not, so
     # all comparisons use the same scenarios without them (force, bias, plant errors kept).
@@ -146,8 +145,8 @@ def run_baselines(B: int, T: float, dt: float, subset: int, ivp_subset: int) -> 
             return 4
 
     def field(t, x, sc):
-        u = jnp.clip(ctrl(x, t).u, -limits[0], limits[0])
-        return cart_pole_dynamics(sc.plant(plant), x, u + sc.force(t))
+        u = jnp.clip(ctrl(x, t).u, -limits.u_max, limits.u_max)
+        return sc.plant(plant).dynamics(x, u + sc.force(t))
 
     def dfx_one(sc):
         sol = diffrax.diffeqsolve(
@@ -193,7 +192,7 @@ def run_baselines(B: int, T: float, dt: float, subset: int, ivp_subset: int) -> 
 
     # (b) solve_ivp per scenario, continuous law, best of RK45 and LSODA at rtol = 1e-6.
     law = jax.jit(lambda x, t: ctrl(x, t).u)
-    rhs_plant = jax.jit(lambda x, u, p, f: cart_pole_dynamics(p, x, u + f))
+    rhs_plant = jax.jit(lambda x, u, p, f: p.dynamics(x, u + f))
     ivp = {}
     for method in ("RK45", "LSODA"):
         t0 = time.perf_counter()

@@ -31,7 +31,7 @@ class Parser(argparse.ArgumentParser):
     def error(self, message: str) -> NoReturn:
         m = re.match(r"unrecognized arguments: (\S+)", message)
         cls = self.system_cls
-        if m and cls is not None and re.fullmatch(r"--[a-z-]+(0|-max)", m.group(1)):
+        if m and cls is not None and _other_systems_state(m.group(1), cls):
             opt = m.group(1)
             kind = "an initial state" if opt.endswith("0") else "a bounded state"
             known = " ".join(
@@ -48,6 +48,21 @@ class Parser(argparse.ArgumentParser):
 
     def _option_names(self) -> list[str]:
         return [o for a in self._actions for o in a.option_strings]
+
+
+def _other_systems_state(opt: str, cls: Any) -> bool:
+    """Is ``opt`` a ``--<state>0`` or ``--<state>-max`` option of another system only?"""
+    from ..systems import SYSTEMS
+
+    m = re.fullmatch(r"--([a-z-]+?)(0|-max)", opt.split("=")[0])
+    if not m:
+        return False
+    state = m.group(1).replace("-", "_")
+    if m.group(2) == "0":
+        mine = set(cls.state_names)
+    else:
+        mine = {cls.state_names[i] for i in cls.bounded_states()}
+    return state not in mine and any(state in c.state_names for c in SYSTEMS.values())
 
 
 def state_option(state: str) -> str:

@@ -62,6 +62,7 @@ def build_parser(system_cls: Any = None, plugins: list[Any] | None = None) -> Pa
     reproduce.add_parser(sub, system_cls)
     for plugin in _plugins() if plugins is None else plugins:
         plugin.add_parser(sub, system_cls)
+    parser.set_defaults(_commands=sub.choices)
     return parser
 
 
@@ -71,7 +72,11 @@ def main(argv: list[str] | None = None) -> int:
         system_cls = _system_from_argv(argv)
         plugins = _plugins()
         parser = build_parser(system_cls, plugins)
-        args = parser.parse_args(argv)
+        args, extra = parser.parse_known_args(argv)
+        if extra:
+            # Let the command's own parser word it, with its options to suggest from.
+            where = args._commands.get(args.command, parser) if args.command else parser
+            where.error(f"unrecognized arguments: {' '.join(extra)}")
         if args.command is None:
             parser.print_help()
             return EXIT_BAD_INPUT

@@ -98,7 +98,7 @@ def tora_energy(params: ToraParams, x: ArrayLike) -> Array:
 
 
 TORA_ETA = (2.0, 2.0, 20.0, 20.0)
-TORA_GAMMA = (0.0, 0.0, 0.0, 0.0)
+TORA_GAMMA = (0.001, 0.001, 0.001, 0.001)
 
 
 @jax.tree_util.register_dataclass
