@@ -21,19 +21,15 @@ import time
 import jax
 
 jax.config.update("jax_enable_x64", True)
-import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from bsmc_jax import Scenario, load_gains_file, simulate_batch  # noqa: E402
-from bsmc_jax._reproduce import LABELS, controllers  # noqa: E402
+from bsmc_jax import CartPole, Scenario, load_gains_file, simulate_batch  # noqa: E402
+from bsmc_jax.cli.reproduce import LABELS, controllers  # noqa: E402
 
 
 def grid_scenarios(X0: np.ndarray) -> Scenario:
     """Undisturbed nominal scenarios, one per initial state (rows of ``X0``)."""
-    n = X0.shape[0]
-    one = Scenario(amplitude=0.0, t_on=np.inf, t_off=np.inf)
-    batch = jax.tree.map(lambda v: jnp.broadcast_to(jnp.asarray(v), (n, *np.shape(v))), one)
-    return batch.__class__(**{**batch.__dict__, "x0": jnp.asarray(X0)})
+    return Scenario.default_for(CartPole, "none").with_initial_states(X0)
 
 
 def main() -> None:
@@ -68,7 +64,7 @@ def main() -> None:
         scen = grid_scenarios(X)
         for name, (ctrl, u_max) in controllers(names, spec).items():
             res = simulate_batch(ctrl, scen, T=args.T, dt=args.dt, u_max=u_max, chunk=args.chunk)
-            ts = np.fmax(res.metrics.pendulum.settling_time, res.metrics.cart.settling_time)
+            ts = np.fmax(res.metrics["pendulum"].settling_time, res.metrics["cart"].settling_time)
             code = np.where(res.diverged, -2.0, np.where(np.isfinite(ts), ts, -1.0))
             maps[(gname, name)] = code.reshape(args.N, args.N)
             fractions[f"{gname} {name}"] = {

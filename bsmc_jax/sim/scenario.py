@@ -74,6 +74,14 @@ class Scenario:
         kw.update(overrides)
         return cls(**kw)
 
+    def with_initial_states(self, x0s: ArrayLike) -> Scenario:
+        """A batch: this scenario once per row of ``x0s`` (shape ``(B, 4)``), e.g. a grid of
+        initial states for a region-of-attraction map."""
+        x0s = np.asarray(x0s)
+        B = x0s.shape[0]
+        batch = jax.tree.map(lambda v: np.broadcast_to(np.asarray(v), (B, *np.shape(v))), self)
+        return dataclasses.replace(batch, x0=x0s)
+
     def force(self, t: ArrayLike) -> Array:
         """Disturbance on the actuated coordinate at time ``t``."""
         on = (t >= self.t_on) & (t <= self.t_off)

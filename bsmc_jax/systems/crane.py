@@ -91,9 +91,10 @@ def crane_energy(params: CraneParams, x: ArrayLike) -> Array:
     )
 
 
-#: Default gains, tuned with ``bsmc tune --system crane`` (see docs/crane.md).
-CRANE_ETA = (1.5, 1.5, 3.0, 3.0)
-CRANE_GAMMA = (0.006, 0.006, 0.006, 0.006)
+#: Default gains: ``bsmc tune --system crane`` (defaults, from η = (1.5, 1.5, 3, 3),
+#: γ = 0.006), rounded; the file is docs/crane_gains.json, the run docs/crane.md.
+CRANE_ETA = (3.5233, 3.7371, 5.1108, 5.2288)
+CRANE_GAMMA = (0.0177, 0.0178, 0.0257, 0.0188)
 
 
 @jax.tree_util.register_dataclass
