@@ -55,8 +55,11 @@ def main() -> None:
         for key, tree in (("a", args.a), ("b", args.b)):
             out = one(tree, cfg)
             rates[key].append(out["scenario_steps_per_s"])
-            print(f"round {r + 1} {key}: {out['scenario_steps_per_s']:.4g} scenario-steps/s "
-                  f"(compile {out['compile_s']:.2f} s, run {out['run_s']:.3f} s)", flush=True)
+            print(
+                f"round {r + 1} {key}: {out['scenario_steps_per_s']:.4g} scenario-steps/s "
+                f"(compile {out['compile_s']:.2f} s, run {out['run_s']:.3f} s)",
+                flush=True,
+            )
     ma, mb = statistics.median(rates["a"]), statistics.median(rates["b"])
     print(f"median a {ma:.4g}, b {mb:.4g} scenario-steps/s; b/a = {mb / ma:.3f}")
 

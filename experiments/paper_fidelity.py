@@ -28,7 +28,6 @@ jax.config.update("jax_enable_x64", True)
 from bsmc_jax import (  # noqa: E402
     BSMC,
     CartPole,
-    Scenario,
     Status,
     paper_scenario,
     simulate,
@@ -72,8 +71,10 @@ def main() -> None:
 
     d, t = 1.0, 0.564 - 0.457
     a = 4 * d / t**2  # accelerate half the way, decelerate the other half, from rest to rest
-    print(f"2. moving the cart {d:g} m in {t:.3f} s from rest to rest needs |p̈| >= 4d/t² = "
-          f"{a:.0f} m/s², i.e. |u| >= (M + m)·{a:.0f} = {1.1 * a:.0f} N (Fig. 4 spans -60..40 N)")
+    print(
+        f"2. moving the cart {d:g} m in {t:.3f} s from rest to rest needs |p̈| >= 4d/t² = "
+        f"{a:.0f} m/s², i.e. |u| >= (M + m)·{a:.0f} = {1.1 * a:.0f} N (Fig. 4 spans -60..40 N)"
+    )
 
     print("3. the printed sign, same law, 14 initial states, T = 10 s:")
     x0s = [(0, 0, th, 0) for th in (0.05, 0.1, 0.2, 0.3, 0.4, 0.5, -0.5)]
@@ -86,8 +87,10 @@ def main() -> None:
         st = Status(int(traj.status))
         ok = not st.diverged and float(np.max(np.abs(np.asarray(traj.x[-1])))) < 1e-2
         settled += ok
-        print(f"   x0 = {x0}: {st.name.lower()}, t_diverged = {float(traj.t_diverged):.3g} s, "
-              f"final |x| = {float(np.max(np.abs(np.asarray(traj.x[-1])))):.3g}")
+        print(
+            f"   x0 = {x0}: {st.name.lower()}, t_diverged = {float(traj.t_diverged):.3g} s, "
+            f"final |x| = {float(np.max(np.abs(np.asarray(traj.x[-1])))):.3g}"
+        )
     print(f"   converged: {settled} of {len(x0s)}")
 
     print("4. interpretations × initial states: smallest settling times (θ, p) [s]")
@@ -106,8 +109,10 @@ def main() -> None:
                 if all(np.isfinite(ts)) and max(ts) < max(best):
                     best = ts
                     where = (variant, sw, mode, th0, p0, band)
-    print(f"   {n} runs; smallest max(Ts θ, Ts p) = {max(best):.3f} s "
-          f"(θ {best[0]:.3f} s, p {best[1]:.3f} s) at {where}; the paper prints 0.865 s, 0.564 s")
+    print(
+        f"   {n} runs; smallest max(Ts θ, Ts p) = {max(best):.3f} s "
+        f"(θ {best[0]:.3f} s, p {best[1]:.3f} s) at {where}; the paper prints 0.865 s, 0.564 s"
+    )
 
 
 if __name__ == "__main__":

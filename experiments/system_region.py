@@ -25,7 +25,6 @@ import numpy as np  # noqa: E402
 
 from bsmc_jax import (  # noqa: E402
     BSMC,
-    Gains,
     Scenario,
     Status,
     get_system,

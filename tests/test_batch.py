@@ -14,7 +14,6 @@ import pytest
 
 from bsmc_jax import (
     BSMC,
-    Scenario,
     ScenarioRanges,
     load_ranges,
     metric_columns,
@@ -93,7 +92,10 @@ def test_samples_respect_ranges():
     assert th.min() >= 0.1 and th.max() <= 0.2 and th.std() > 0.02
     np.testing.assert_allclose(s.amplitude, 0.3)
     assert np.all(np.asarray(s.t_off) >= np.asarray(s.t_on))
-    assert 0.9 <= np.asarray(s.errors["M_scale"]).min() and np.asarray(s.errors["M_scale"]).max() <= 1.1
+    assert (
+        0.9 <= np.asarray(s.errors["M_scale"]).min()
+        and np.asarray(s.errors["M_scale"]).max() <= 1.1
+    )
 
 
 def test_default_ranges_contain_the_paper_case():

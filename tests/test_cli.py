@@ -57,7 +57,9 @@ def test_simulate_writes_csv_plot_and_table(good_run, tmp):
     m = trajectory_metrics(ref, paper_scenario(0.5))
     row = next(r for r in good_run.stdout.splitlines() if r.startswith("Settling time"))
     printed = [float(v) if v != "—" else np.nan for v in row.split()[-2:]]
-    np.testing.assert_allclose(printed, [m["pendulum"].settling_time, m["cart"].settling_time], rtol=1e-3)
+    np.testing.assert_allclose(
+        printed, [m["pendulum"].settling_time, m["cart"].settling_time], rtol=1e-3
+    )
     assert not [f for f in os.listdir(tmp) if f.endswith(".tmp")]
 
 

@@ -4,7 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from bsmc_jax import CartPoleParams, CartPole, cart_pole_dynamics
+from bsmc_jax import CartPole, CartPoleParams, cart_pole_dynamics
 
 RNG = np.random.default_rng(1)
 STATES = RNG.uniform([-3, -3, -1.5, -6], [3, 3, 1.5, 6], size=(200, 4))

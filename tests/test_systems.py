@@ -166,7 +166,9 @@ def test_regular_form_identities_along_the_plant(name):
 
         r0, r1 = rates(0.0), rates(7.0)
         np.testing.assert_allclose(r0[0], xi[1], rtol=1e-12, atol=1e-12)
-        np.testing.assert_allclose([r0[1], r1[1]], [system.y2_drift(xi)] * 2, rtol=1e-11, atol=1e-11)
+        np.testing.assert_allclose(
+            [r0[1], r1[1]], [system.y2_drift(xi)] * 2, rtol=1e-11, atol=1e-11
+        )
         U = 7.0 - float(system.input_from_U(xi, 0.0))  # input_from_U is affine in U
         np.testing.assert_allclose(
             r1, system.drift(xi) + system.input_direction(xi) * U, rtol=1e-11, atol=1e-10

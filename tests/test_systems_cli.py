@@ -52,8 +52,8 @@ def test_batch_and_tune_round_trip(tmp_path, capsys, name):
     assert spec.system == name
     val = doc["metrics"]["validation"]
     out, summary = tmp_path / "m.csv", tmp_path / "s.json"
-    rc = main(["batch", "--system", name, "--gains", str(g), "--n", "3", "--seed", "1",
-               "--T", "1", "--dt", "0.01", "--out", str(out), "--summary", str(summary)])  # fmt: skip
+    rc = main(["batch", "--system", name, "--gains", str(g), "--n", "3", "--seed", "1", "--T",
+               "1", "--dt", "0.01", "--out", str(out), "--summary", str(summary)])  # fmt: skip
     assert rc == 0
     rows = list(csv.DictReader(out.open()))
     assert len(rows) == 3
@@ -81,10 +81,16 @@ def test_batch_and_tune_round_trip(tmp_path, capsys, name):
     [
         (["simulate", "--system", "boat"], "unknown system 'boat'"),
         (["simulate", "--system", "cran"], "did you mean 'crane'"),
-        (["simulate", "--system", "crane", "--theta0", "0.2"], "--theta0 is not an initial state of crane"),
+        (
+            ["simulate", "--system", "crane", "--theta0", "0.2"],
+            "--theta0 is not an initial state of crane",
+        ),
         (["simulate", "--system", "tora", "--p0", "0.2"], "--p0 is not an initial state of tora"),
         (["simulate", "--system", "crane", "--phi0", "1.6"], "--phi0 1.6 rad is outside"),
-        (["simulate", "--system", "crane", "--phi0", "1.45"], "beyond the divergence threshold --phi-max"),
+        (
+            ["simulate", "--system", "crane", "--phi0", "1.45"],
+            "beyond the divergence threshold --phi-max",
+        ),
         (["simulate", "--system", "crane", "--phi-max", "2.0"], "--phi-max must be inside"),
         (["batch", "--system", "tora", "--theta-max", "1"], "--theta-max is not a bounded state"),
         (["simulate", "--thetaa0", "0.2"], "did you mean --theta0"),

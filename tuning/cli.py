@@ -144,7 +144,9 @@ def add_parser(sub, S) -> None:
         + ", tau_t [s], tau_e (defaults "
         + ",".join(f"{n}=1" for n in _output_states(S))
         + ",energy=0.01,tv=0,overshoot=0,div=20,tau_t=0.5,tau_e=0.05,"
-        + ",".join(f"band_{n}={o.band:g}" for n, o in zip(_output_states(S), S.outputs, strict=True))
+        + ",".join(
+            f"band_{n}={o.band:g}" for n, o in zip(_output_states(S), S.outputs, strict=True)
+        )
         + ")",
     )
     o.add_argument(
@@ -272,7 +274,11 @@ def _hard_metrics(ctrl, scenarios, cfg, J: float) -> dict:
 
 
 def _table(before: dict, after: dict, S) -> str:
-    rows = [("objective J", "objective"), ("success rate", "success_rate"), ("diverged", "n_diverged")]
+    rows = [
+        ("objective J", "objective"),
+        ("success rate", "success_rate"),
+        ("diverged", "n_diverged"),
+    ]
     for n, o in zip(_output_states(S), S.outputs, strict=True):
         sym = cli.symbol(o.label)
         rows += [

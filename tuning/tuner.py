@@ -184,6 +184,7 @@ class TuneConfig:
             raise TuneError(f"the ranges are {self.ranges.system.name}'s, not {self.system}'s")
         if len(self.objective.w_outputs) != len(sc.outputs):
             raise TuneError(f"the objective needs one weight per output of {self.system}")
+
         def positive_int(name):
             v = getattr(self, name)
             if not isinstance(v, int) or v < 1:
@@ -289,9 +290,7 @@ def batch_parts(theta: jax.Array, scenarios, cfg: TuneConfig) -> ScenarioCost:
 
 
 def _has_noise(r: ScenarioRanges) -> bool:
-    return any(
-        max(abs(a), abs(b)) > 0 for k, (a, b) in r.values.items() if k.startswith("noise_")
-    )
+    return any(max(abs(a), abs(b)) > 0 for k, (a, b) in r.values.items() if k.startswith("noise_"))
 
 
 def make_loss(cfg: TuneConfig) -> Callable:

@@ -243,9 +243,7 @@ def load_ranges(args: argparse.Namespace, system_cls: Any) -> Any:
     from ..sim.sampler import ScenarioRanges, load_ranges
 
     try:
-        ranges = (
-            load_ranges(args.ranges, system_cls) if args.ranges else ScenarioRanges(system_cls)
-        )
+        ranges = load_ranges(args.ranges, system_cls) if args.ranges else ScenarioRanges(system_cls)
     except ValueError as e:
         raise BadInput(str(e)) from None
     for s, b in bounds_of(args, system_cls).items():

@@ -250,8 +250,8 @@ NOTE = (
     "printed (OCR). The paper does not state how it measures rise, peak and settling times or "
     "which band it uses, its printed cart undershoot is positive although an undershoot is "
     "signed, and its model has a sign typo (corrected here); the numbers are therefore not "
-    "expected to agree closely (see docs/paper_fidelity.md). Chen & Huang's controller (the paper's comparison) is not "
-    "available and is not reproduced."
+    "expected to agree closely (see docs/paper_fidelity.md). Chen & Huang's controller (the "
+    "paper's comparison) is not available and is not reproduced."
 )
 
 
@@ -301,7 +301,9 @@ def add_parser(sub: Any, system_cls: Any) -> None:
         default="bsmc_table1,bsmc_tuned,lqr,smc",
         help="comma-separated: bsmc_table1, bsmc_tuned, lqr, smc (all)",
     )
-    rep.add_argument("--theta0", type=common.finite("--theta0"), default=0.5, help="rod angle [rad]")
+    rep.add_argument(
+        "--theta0", type=common.finite("--theta0"), default=0.5, help="rod angle [rad]"
+    )
     rep.add_argument("--T", type=common.finite("--T"), default=40.0, help="horizon [s] (40)")
     rep.add_argument("--dt", type=common.finite("--dt"), default=1e-3, help="RK4 step [s] (0.001)")
 

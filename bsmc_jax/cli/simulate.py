@@ -19,8 +19,10 @@ def add_parser(sub: Any, system_cls: Any) -> None:
         "simulate",
         help="simulate one closed-loop run and print its Table 2 metrics",
         description=f"Simulate the {S.title} under BSMC for one scenario (default: "
-        + ", ".join(f"{s}0 = {v:g} {u}" for s, v, u in zip(S.state_names, S.default_x0,
-                                                            S.state_units, strict=True))
+        + ", ".join(
+            f"{s}0 = {v:g} {u}"
+            for s, v, u in zip(S.state_names, S.default_x0, S.state_units, strict=True)
+        )
         + f"; disturbance {S.disturbances[disturbances[0]].doc}; T = 40 s; the system's "
         "default gains).",
     )
@@ -32,7 +34,10 @@ def add_parser(sub: Any, system_cls: Any) -> None:
     ):
         opt = state_option(name) + "0"
         s.add_argument(
-            opt, dest=f"x0_{name}", type=finite(opt), metavar=unit.upper().replace("/", "_"),
+            opt,
+            dest=f"x0_{name}",
+            type=finite(opt),
+            metavar=unit.upper().replace("/", "_"),
             help=f"{label} [{unit}] ({v:g})",
         )
     s.add_argument(
@@ -50,9 +55,7 @@ def add_parser(sub: Any, system_cls: Any) -> None:
     s.add_argument("--id", type=int, help="scenario id to replay")
     common.add_numerics_options(sim, S)
     o = sim.add_argument_group("output")
-    o.add_argument(
-        "--out", metavar="FILE.csv", help=f"write the trajectory as CSV ({_header(S)})"
-    )
+    o.add_argument("--out", metavar="FILE.csv", help=f"write the trajectory as CSV ({_header(S)})")
     o.add_argument(
         "--decimate",
         type=common.positive_int("--decimate"),
@@ -87,7 +90,9 @@ def metrics_table(m: Any, disturbed: bool, system: Any) -> str:
         ]
     heads = [output_heading(o) for o in outs]
     widths = [max(len(h) + 2, 14) for h in heads]
-    lines = [f"{'Specification':<22}" + "".join(f"{h:>{w}}" for h, w in zip(heads, widths, strict=True))]
+    lines = [
+        f"{'Specification':<22}" + "".join(f"{h:>{w}}" for h, w in zip(heads, widths, strict=True))
+    ]
     lines += [
         f"{name:<22}" + "".join(f"{common.fmt(v):>{w}}" for v, w in zip(vals, widths, strict=True))
         for name, vals in rows
@@ -95,7 +100,8 @@ def metrics_table(m: Any, disturbed: bool, system: Any) -> str:
     u = system.input_unit
     lines.append(
         f"Input: energy {common.fmt(m.input.energy)} {common.energy_unit(u)}, max|u| "
-        f"{common.fmt(m.input.max_abs_u)} {u}, total variation {common.fmt(m.input.total_variation)} {u}"
+        f"{common.fmt(m.input.max_abs_u)} {u}, "
+        f"total variation {common.fmt(m.input.total_variation)} {u}"
     )
     return "\n".join(lines)
 
@@ -248,7 +254,9 @@ def run(args: argparse.Namespace, system_cls: Any) -> int:
     lead = S.state_names[S.outputs[0].state]
     lead_i = S.state_names.index(lead)
     lead_sym = common.symbol(S.state_labels[lead_i])
-    title = f"{label}, {lead_sym}0 = {x0[lead_i]:g} {S.state_units[lead_i]}, disturbance: {disturbance}"
+    title = (
+        f"{label}, {lead_sym}0 = {x0[lead_i]:g} {S.state_units[lead_i]}, disturbance: {disturbance}"
+    )
     if out is not None:
         atomic_write_bytes(out, csv_bytes(traj, args.decimate, S))
     if plot is not None:

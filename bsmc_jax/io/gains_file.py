@@ -158,9 +158,7 @@ def parse_gains_json(doc: Any, source: str = "gains file") -> GainsFile:
         if "system" not in doc:
             raise err("missing field 'system'")
         if doc["system"] not in SYSTEMS:
-            raise err(
-                f"field 'system' must be one of {', '.join(SYSTEMS)}, got {doc['system']!r}"
-            )
+            raise err(f"field 'system' must be one of {', '.join(SYSTEMS)}, got {doc['system']!r}")
         cls = system_class(doc["system"])
 
     g = _section(doc, "gains", ("eta", "gamma"), err)
@@ -187,9 +185,7 @@ def parse_gains_json(doc: Any, source: str = "gains file") -> GainsFile:
     u_max = math.inf if u_max is None else _number(u_max, "controller.u_max", err)
 
     p = _section(doc, "plant", cls.param_names, err)
-    plant = cls.from_param_values(
-        {k: _number(p[k], f"plant.{k}", err) for k in cls.param_names}
-    )
+    plant = cls.from_param_values({k: _number(p[k], f"plant.{k}", err) for k in cls.param_names})
 
     extras = {}
     for key in ("objective", "metrics", "provenance"):

@@ -176,7 +176,9 @@ def stream_metrics(
     n_out = len(outputs)
     bands = tuple(o.band for o in outputs) if bands is None else tuple(bands)
     # (state index, window kind, band) of each accumulator, window-major.
-    pairs = tuple((o.state, kind, b) for kind in range(_WINDOWS) for o, b in zip(outputs, bands, strict=True))
+    pairs = tuple(
+        (o.state, kind, b) for kind in range(_WINDOWS) for o, b in zip(outputs, bands, strict=True)
+    )
     n_rise = 2 * n_out  # the transient and disturbance windows need rise times
 
     def observe(streams: _Streams, smp: Sample, i: Array, applied: Array) -> _Streams:

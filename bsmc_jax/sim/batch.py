@@ -342,9 +342,7 @@ def summarize(
         "n_success": int(np.sum(success)),
         "n_diverged": int(np.sum(result.diverged)),
         "n_singular": int(np.sum(result.singular)),
-        "status_counts": {
-            st.name.lower(): int(np.sum(result.status == int(st))) for st in Status
-        },
+        "status_counts": {st.name.lower(): int(np.sum(result.status == int(st))) for st in Status},
         "metrics": {k: _stats(v) for k, v in m.items()},
         "worst": worst_cases,
     }

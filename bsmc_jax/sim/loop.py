@@ -307,7 +307,7 @@ def closed_loop(
     ``i + 1`` and returns the :class:`Sample` at step ``i``; ``sample_at(carry, i)`` is that
     sample without advancing (for the final one). Divergence freezes the state.
     """
-    u_max, coeff_min = limits.u_max, limits.coeff_min
+    u_max = limits.u_max
     bounded, bound_values = limits.resolve(plant)
     x0 = jnp.asarray(scenario.x0)
     dtype = x0.dtype

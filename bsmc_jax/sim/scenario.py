@@ -10,7 +10,6 @@ import numpy as np
 from jax import Array
 from jax.typing import ArrayLike
 
-
 #: Number of sinusoids in each of δ2(t) and δ4(t).
 N_DELTA_TERMS = 2
 

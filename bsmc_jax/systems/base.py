@@ -15,7 +15,8 @@ A system must have a *regular form* (paper §3, eq. 6) with coordinates
 
 and a *virtual control* ``z1* = κ(ξ, v, ẑ2)``: the ``z1`` that makes the ``y2`` drift equal a
 demanded ``v`` (exactly, or as close as the system allows, e.g. saturated), where ``ẑ2`` is the
-value of ``z2`` the law uses inside it (the current ``z2`` frozen, or 0; see :class:`~bsmc_jax.BSMC`).
+value of ``z2`` the law uses inside it (the current ``z2`` frozen, or 0; see
+:class:`~bsmc_jax.BSMC`).
 """
 
 from __future__ import annotations

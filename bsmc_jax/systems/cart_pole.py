@@ -16,7 +16,7 @@ import numpy as np
 from jax import Array
 from jax.typing import ArrayLike
 
-from .base import Disturbance, NO_DISTURBANCE, Output, ParamError, System
+from .base import NO_DISTURBANCE, Disturbance, Output, ParamError, System
 
 _TWO_PI = 2.0 * math.pi
 

@@ -86,8 +86,11 @@ def crane_energy(params: CraneParams, x: ArrayLike) -> Array:
     p_dot, phi, phi_dot = x[1], x[2], x[3]
     M, m, l, g = params.M, params.m, params.l, params.g
     c = jnp.cos(phi)
-    return 0.5 * (M + m) * p_dot**2 + m * l * c * p_dot * phi_dot + 0.5 * m * l**2 * phi_dot**2 - (
-        m * g * l * c
+    return (
+        0.5 * (M + m) * p_dot**2
+        + m * l * c * p_dot * phi_dot
+        + 0.5 * m * l**2 * phi_dot**2
+        - (m * g * l * c)
     )
 
 
@@ -139,7 +142,9 @@ class Crane(System):
     default_x0 = (-1.0, 0.0, 0.0, 0.0)
     disturbances = {
         "none": NO_DISTURBANCE,
-        "paper": Disturbance(0.3, 1.0, 0.0, 20.0, 30.0, "0.3 cos(t) N on the trolley on [20, 30] s"),
+        "paper": Disturbance(
+            0.3, 1.0, 0.0, 20.0, 30.0, "0.3 cos(t) N on the trolley on [20, 30] s"
+        ),
     }
     default_eta = CRANE_ETA
     default_gamma = CRANE_GAMMA

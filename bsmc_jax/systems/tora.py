@@ -200,9 +200,7 @@ class Tora(System):
     def to_regular(self, x: ArrayLike) -> Array:
         x = jnp.asarray(x)
         mu = self.mu
-        return jnp.stack(
-            [x[0] + mu * jnp.sin(x[2]), x[1] + mu * x[3] * jnp.cos(x[2]), x[2], x[3]]
-        )
+        return jnp.stack([x[0] + mu * jnp.sin(x[2]), x[1] + mu * x[3] * jnp.cos(x[2]), x[2], x[3]])
 
     def from_regular(self, xi: ArrayLike) -> Array:
         xi = jnp.asarray(xi)
