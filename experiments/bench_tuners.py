@@ -111,7 +111,7 @@ def run_seed(seed: int, args) -> dict:
 
     def validation(z) -> dict:
         J, parts = f_val(jnp.asarray(z))
-        st, sp = np.asarray(parts.settling_theta), np.asarray(parts.settling_p)
+        st, sp = (np.asarray(v) for v in parts.settling)  # the cart-pendulum's θ, then p
         ok = ~np.asarray(parts.diverged) & np.isfinite(st) & np.isfinite(sp)
         return {
             "val_cost": float(J),

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import sys
 
-from bsmc_jax._cli import main
+from bsmc_jax.cli import main
 
 if __name__ == "__main__":
     sys.exit(main(["reproduce", *sys.argv[1:]]))

@@ -23,10 +23,15 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 import numpy as np  # noqa: E402
-from bsmc_jax._batch import metric_columns  # noqa: E402
-from bsmc_jax._reproduce import LABELS, controllers  # noqa: E402
 
-from bsmc_jax import load_gains_file, sample_scenarios, simulate_batch, summarize  # noqa: E402
+from bsmc_jax import (  # noqa: E402
+    load_gains_file,
+    metric_columns,  # noqa: E402
+    sample_scenarios,
+    simulate_batch,
+    summarize,
+)
+from bsmc_jax.cli.reproduce import LABELS, controllers  # noqa: E402
 
 
 def main() -> None:

@@ -66,9 +66,9 @@ def main() -> None:
                 "total_variation_N": float(m.input.total_variation),
                 "power_above_10Hz_N2": hf,
                 "share_above_10Hz": share,
-                "settling_theta_s": float(m.pendulum.settling_time),
-                "settling_p_s": float(m.cart.settling_time),
-                "recovery_p_s": float(m.cart_recovery_time),
+                "settling_theta_s": float(m["pendulum"].settling_time),
+                "settling_p_s": float(m["cart"].settling_time),
+                "recovery_p_s": float(m.recovery_time_of("cart")),
                 "energy_N2s": float(m.input.energy),
                 "max_abs_u_N": float(m.input.max_abs_u),
             }

@@ -35,9 +35,8 @@ def main() -> None:
 
     from bsmc_jax import (
         BSMC,
-        CartPoleParams,
+        CartPole,
         Gains,
-        cart_pole_dynamics,
         paper_scenario,
         rk4_step,
         simulate,
@@ -47,17 +46,17 @@ def main() -> None:
     x = jnp.array([0.1, -0.2, 0.3, 0.1], dtype)
     t = jnp.asarray(0.5, dtype)
     ctrl = jax.tree.map(lambda v: jnp.asarray(v, dtype), BSMC())
-    plant = CartPoleParams()
+    plant = CartPole()
 
     def law(c, x, t):
         return c(x, t).u
 
     def sampled_step(c, x, t):
         u = c(x, t).u
-        return rk4_step(lambda tt, xx: cart_pole_dynamics(plant, xx, u), t, x, 1e-3)
+        return rk4_step(lambda tt, xx, c: plant.dynamics(xx, u), t, x, 1e-3)
 
     def continuous_step(c, x, t):
-        return rk4_step(lambda tt, xx: cart_pole_dynamics(plant, xx, c(xx, tt).u), t, x, 1e-3)
+        return rk4_step(lambda tt, xx, _: plant.dynamics(xx, c(xx, tt).u), t, x, 1e-3)
 
     print(
         f"machine: {platform.node()} ({platform.machine()}), JAX {jax.__version__}, "

@@ -201,3 +201,39 @@ def test_sinusoids_advanced_by_rotation_match_direct_evaluation():
     t_end = n * 1e-3
     np.testing.assert_allclose(carry.waves[0], jnp.cos(omega * t_end + alpha), atol=1e-10)
     np.testing.assert_allclose(carry.waves[1], jnp.sin(omega * t_end + alpha), atol=1e-10)
+
+
+def test_status_says_why_a_run_ended():
+    """One Status per run: a state bound (and which state), the actuator limit, a singular
+    coefficient, and OK; the enumeration's order puts every divergence above the warnings."""
+    from bsmc_jax import Status
+
+    big = Scenario(x0=np.array([0.0, 0.0, 0.2, 0.0]), amplitude=800.0, omega=3.0, t_on=0.0)
+    tr = simulate(BSMC(), big, T=T, dt=DT)
+    assert Status(int(tr.status)) == Status.STATE_BOUND
+    assert CartPole.state_names[int(tr.bound)] in ("theta", "p")
+    tight = simulate(BSMC(), paper_scenario(0.5), T=T, dt=DT, limits=Limits(bounds={"p": 0.2}))
+    assert Status(int(tight.status)) == Status.STATE_BOUND and int(tight.bound) == 0
+    assert Status(int(simulate(BSMC(), paper_scenario(0.5), T=T, dt=DT, u_max=15.0).status)) == (
+        Status.SATURATED
+    )
+    coeff = simulate(BSMC(), paper_scenario(0.5), T=T, dt=DT, coeff_min=10.0)
+    assert Status(int(coeff.status)) == Status.SINGULAR
+    ok = simulate(BSMC(), paper_scenario(0.5), T=T, dt=DT)
+    assert Status(int(ok.status)) == Status.OK and int(ok.bound) == -1
+    assert all(s.diverged == (s >= Status.NON_FINITE) for s in Status)
+
+
+def test_a_traced_start_outside_the_domain_ends_the_run_at_t0():
+    """Under jit the eager checks cannot see the values; the run then ends at t = 0 with the
+    matching status instead of producing NaN."""
+    from bsmc_jax import Status
+
+    run = jax.jit(lambda x0: simulate(BSMC(), Scenario(x0=x0), T=T, dt=DT))
+    out = run(jnp.array([0.0, 0.0, 1.6, 0.0]))
+    assert Status(int(out.status)) == Status.OUT_OF_DOMAIN and float(out.t_diverged) == 0.0
+    beyond = run(jnp.array([60.0, 0.0, 0.1, 0.0]))
+    assert Status(int(beyond.status)) == Status.STATE_BOUND and int(beyond.bound) == 0
+    assert np.all(np.isfinite(np.asarray(out.x)))
+    nan = run(jnp.array([0.0, jnp.nan, 0.1, 0.0]))
+    assert Status(int(nan.status)) == Status.NON_FINITE
