@@ -88,6 +88,7 @@ def test_baselines_stabilise_the_nominal_plant_from_0_2(ctrl):
     assert np.isfinite(m["pendulum"].settling_time) and np.isfinite(m["cart"].settling_time)
 
 
+@pytest.mark.slow
 def test_every_controller_runs_through_simulate_batch_and_the_metrics():
     scen = sample_scenarios(jax.random.key(3), 4)
     for ctrl in (BSMC(), LQR(), SMC()):

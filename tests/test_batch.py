@@ -124,6 +124,7 @@ def test_unstable_scenarios_are_reported_and_statistics_stay_finite(scenarios):
     assert st["count"] == 3 and np.isfinite(st["mean"])
 
 
+@pytest.mark.slow
 def test_sharded_equals_unsharded(tmp_path):
     """Four forced host devices in a subprocess: the sharded batch equals the one-device run."""
     code = textwrap.dedent(

@@ -270,6 +270,7 @@ def test_bad_batch_input_exits_2(tmp):
         assert not (tmp / f"bad{i}.csv").exists()
 
 
+@pytest.mark.slow
 def test_interrupted_batch_keeps_finished_chunks(tmp):
     """Ctrl-C after the first chunk: the finished scenarios are written (atomically), the
     summary says the run was interrupted, and the exit status is 130."""

@@ -22,6 +22,7 @@ def _cost(variant):
     return cost
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("variant", ["paper", "exact"])
 def test_gain_gradient_matches_central_differences(variant):
     theta0 = jnp.concatenate([Gains().eta, jnp.array([0.05, 0.08, 0.03, 0.1])])

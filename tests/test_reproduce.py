@@ -22,6 +22,8 @@ from bsmc_jax import (
 from bsmc_jax.cli import main
 from bsmc_jax.cli.reproduce import FIGURES
 
+pytestmark = pytest.mark.slow  # CLI subprocesses and tuning runs
+
 SHORT = ["--T", "3", "--dt", "0.01"]
 
 

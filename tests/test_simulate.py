@@ -44,6 +44,7 @@ def test_sampled_mode_holds_u_over_each_step(nominal):
         np.testing.assert_allclose(out.s, nominal.s[k], rtol=1e-12, atol=1e-14)
 
 
+@pytest.mark.slow
 def test_huge_disturbance_diverges_without_nan_in_state_or_gradient():
     scen = Scenario(x0=np.array([0.0, 0.0, 0.2, 0.0]), amplitude=800.0, omega=3.0, t_on=0.0)
 

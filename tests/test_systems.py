@@ -296,6 +296,7 @@ def test_continuous_mode_matches_scipy_dop853(name):
     assert np.max(np.abs(np.asarray(traj.x[0]) - np.asarray(traj.x[-1]))) > 0.1 * scale.min()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["crane", "tora"])
 @pytest.mark.parametrize("variant", ["paper", "exact"])
 def test_gain_gradient_matches_central_differences(name, variant):

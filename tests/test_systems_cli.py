@@ -38,6 +38,7 @@ def test_simulate_writes_the_systems_columns(tmp_path, capsys, name):
     assert (tmp_path / "f.png").stat().st_size > 10_000
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["crane", "tora"])
 def test_batch_and_tune_round_trip(tmp_path, capsys, name):
     """`bsmc tune --system NAME` writes a schema-2 file for NAME; `bsmc batch --gains` on the

@@ -11,6 +11,8 @@ import pytest
 
 from bsmc_jax.cli import main
 
+pytestmark = pytest.mark.slow  # CLI subprocesses and tuning runs
+
 TINY = [
     "--train",
     "3",

@@ -72,6 +72,7 @@ def _loss_and_grads(cfg):
     return train, z0
 
 
+@pytest.mark.slow
 def test_reverse_and_forward_gradients_agree_with_finite_differences():
     cfg = dataclasses.replace(TINY, objective=Objective(w_tv=0.01, w_overshoot=0.5))
     train, z0 = _loss_and_grads(cfg)
@@ -93,6 +94,7 @@ def tiny_tuner():
     return Tuner(TINY)
 
 
+@pytest.mark.slow
 def test_step_compiles_once_and_lowers_the_training_cost(tiny_tuner):
     res = tune(TINY, tuner=tiny_tuner)
     assert tiny_tuner.traces == 1  # steps 2..4 reused the compiled step

@@ -30,6 +30,7 @@ from bsmc_jax import (
     closed_loop,
     input_init,
     input_update,
+    settling_hard,
     settling_init,
     settling_soft,
     settling_update,
@@ -142,10 +143,6 @@ def _signal_update(acc: _Signal, w, t_next, e, e_a, band, soft: SoftSettling) ->
     )
 
 
-def _hard(s: Settling) -> Array:
-    return jnp.where(s.last_out, jnp.nan, s.t_after_out)
-
-
 class _Acc(NamedTuple):
     signals: tuple[_Signal, ...]
     u: InputAccumulator
@@ -220,7 +217,7 @@ def scenario_cost(
     return ScenarioCost(
         cost=cost,
         soft_settling=soft_ts,
-        settling=tuple(_hard(a.settle) for a in acc.signals),
+        settling=tuple(settling_hard(a.settle, 0.0) for a in acc.signals),
         energy=acc.u.energy,
         total_variation=acc.u.tv,
         max_abs_u=acc.u.max_abs_u,
@@ -269,4 +266,4 @@ def soft_settling_time(
         return settling_update(acc, jnp.array(True), tk + dt, jnp.abs(ek), band, soft), None
 
     acc, _ = jax.lax.scan(body, settling_init(e.dtype, soft=True), (t, e))
-    return settling_soft(acc, soft), _hard(acc)
+    return settling_soft(acc, soft), settling_hard(acc, 0.0)

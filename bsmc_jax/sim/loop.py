@@ -93,14 +93,19 @@ class Limits(NamedTuple):
         return tuple(idx), tuple(vals)
 
 
-def check_limits(system: System, limits: Limits) -> None:
-    """Validate concrete limits against ``system`` (``ValueError`` naming the bound)."""
+def _concrete_bounds(system: System, limits: Limits):
+    """``(state index, bound)`` of every bounded state whose bound is a concrete number."""
     idx, vals = limits.resolve(system)
     for i, b in zip(idx, vals, strict=True):
         try:
-            b = float(b)
+            yield i, float(b)
         except (TypeError, jax.errors.ConcretizationTypeError):
             continue
+
+
+def check_limits(system: System, limits: Limits) -> None:
+    """Validate concrete limits against ``system`` (``ValueError`` naming the bound)."""
+    for i, b in _concrete_bounds(system, limits):
         name = system.state_names[i]
         lo, hi = system.domain[i]
         edge = min(-lo, hi)
@@ -277,12 +282,7 @@ def check_scenario(system: System, scenario: Scenario, limits: Limits) -> None:
                 f"{name}0 = {bad:.4g} {system.state_units[i]} is outside the law's domain "
                 f"({lo:.4g}, {hi:.4g})"
             )
-    idx, vals = limits.resolve(system)
-    for i, b in zip(idx, vals, strict=True):
-        try:
-            b = float(b)
-        except (TypeError, jax.errors.ConcretizationTypeError):
-            continue
+    for i, b in _concrete_bounds(system, limits):
         if np.any(np.abs(x0[:, i]) >= b):
             name = system.state_names[i]
             raise ValueError(

@@ -268,6 +268,18 @@ class System(abc.ABC):
         return np.asarray(A), np.asarray(B).reshape(-1, 1)
 
 
+class TanProduct:
+    """The paper's product form ``f(ξ) = Γ1(z1, z2) tan z1`` (cart-pendulum, crane): the
+    virtual control inverts it as ``z1* = atan(v / Γ1(z1, ẑ2))``. Mix in before
+    :class:`System` and define ``Gamma1(z1, z2)``."""
+
+    def y2_drift(self, xi: Any) -> Array:
+        return self.Gamma1(xi[2], xi[3]) * jnp.tan(xi[2])
+
+    def virtual_control(self, xi: Any, v: Array, z2_hat: Array) -> Array:
+        return jnp.arctan(v / self.Gamma1(xi[2], z2_hat))
+
+
 def unstack(v: Array) -> tuple[Array, Array, Array, Array]:
     """A 4-vector as four scalars, so that XLA sees one value of each coordinate (and computes
     each ``sin``/``cos`` of it once) instead of slices of many different stacked arrays."""

@@ -16,7 +16,7 @@ import numpy as np
 from jax import Array
 from jax.typing import ArrayLike
 
-from .base import NO_DISTURBANCE, Disturbance, Output, ParamError, System
+from .base import NO_DISTURBANCE, Disturbance, Output, ParamError, System, TanProduct
 
 _TWO_PI = 2.0 * math.pi
 
@@ -123,7 +123,7 @@ TABLE1_GAMMA = (0.006, 0.006, 0.006, 0.006)
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
-class CartPole(System):
+class CartPole(TanProduct, System):
     """The cart-pendulum and its regular form (paper eqs. 28–29)::
 
         y1 = p + (4l/3) ln((1 + sinθ)/cosθ)      y2 = ṗ + 4l θ̇ / (3 cosθ)
@@ -221,12 +221,6 @@ class CartPole(System):
     def Upsilon2(self, theta1: Array) -> Array:
         P = self.params
         return -jnp.cos(theta1) / (P.l * rho(P, theta1))
-
-    def y2_drift(self, xi) -> Array:
-        return self.Gamma1(xi[2], xi[3]) * jnp.tan(xi[2])
-
-    def virtual_control(self, xi, v: Array, z2_hat: Array) -> Array:
-        return jnp.arctan(v / self.Gamma1(xi[2], z2_hat))
 
     def F2(self, xi) -> Array:
         return self.Gamma2(xi[2])

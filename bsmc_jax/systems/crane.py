@@ -20,7 +20,7 @@ import jax.numpy as jnp
 from jax import Array
 from jax.typing import ArrayLike
 
-from .base import NO_DISTURBANCE, Disturbance, Output, ParamError, System
+from .base import NO_DISTURBANCE, Disturbance, Output, ParamError, System, TanProduct
 
 
 @jax.tree_util.register_dataclass
@@ -102,7 +102,7 @@ CRANE_GAMMA = (0.0177, 0.0178, 0.0257, 0.0188)
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
-class Crane(System):
+class Crane(TanProduct, System):
     """The overhead crane and its regular form::
 
         y1 = p + l ln((1 + sinφ)/cosφ)           y2 = ṗ + l φ̇ / cosφ
@@ -194,12 +194,6 @@ class Crane(System):
     def _rho(self, phi: Array) -> Array:
         s = jnp.sin(phi)
         return self.params.M + self.params.m * s * s
-
-    def y2_drift(self, xi) -> Array:
-        return self.Gamma1(xi[2], xi[3]) * jnp.tan(xi[2])
-
-    def virtual_control(self, xi, v: Array, z2_hat: Array) -> Array:
-        return jnp.arctan(v / self.Gamma1(xi[2], z2_hat))
 
     def F2(self, xi) -> Array:
         P = self.params
