@@ -3,7 +3,8 @@
 The paper claims the BSMC input shows only "low-frequency vibration". On the paper's test
 (``θ0 = 0.5 rad``, ``0.3 cos t`` N on ``[20, 30] s``, ``T = 40 s``, ``dt = 1 ms``, sampled,
 Table 1 gains) this measures, for ``hard`` switching and for ``sat`` and ``tanh`` at several
-boundary-layer widths ``ε``: the total variation of ``u`` (the chattering measure of docs/model_and_law.md §5),
+boundary-layer widths ``ε``: the total variation of ``u`` (the chattering measure of
+docs/model_and_law.md §5),
 the mean power of ``u`` above 10 Hz (Parseval, ``|U(f)|²`` summed over ``|f| > 10 Hz``,
 divided by ``N²``) and its share of the power of ``u − mean(u)``, and the settling times of
 ``θ`` and ``p``. Prints a Markdown table, writes a CSV and a figure. A script, not a test.

@@ -347,6 +347,21 @@ def scenario_batches(cfg: TuneConfig, dtype) -> tuple[Any, Any]:
     return train, val
 
 
+def batch_sharding(n: int):
+    """A sharding of a batch of ``n`` scenarios over the local devices along its leading
+    axis, or ``None`` with one device or when ``n`` does not divide evenly."""
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    devices = jax.local_devices()
+    if len(devices) < 2 or n % len(devices):
+        return None
+    return NamedSharding(Mesh(np.array(devices), ("batch",)), PartitionSpec("batch"))
+
+
+def _place(tree, sharding):
+    return tree if sharding is None else jax.device_put(tree, sharding)
+
+
 class Tuner:
     """The jitted pieces of one tuning configuration."""
 
@@ -355,6 +370,11 @@ class Tuner:
         self.dtype = jnp.dtype(dtype)
         self.opt = make_optimizer(cfg)
         self.train, self.val = scenario_batches(cfg, self.dtype)
+        # Spread the scenarios over the local devices (on a CPU: one per core, when the
+        # process asked XLA for them), so that one step uses every core.
+        self.sharding = batch_sharding(cfg.n_train)
+        self.train = _place(self.train, self.sharding)
+        self.val = _place(self.val, batch_sharding(cfg.n_val))
         self.traces = 0  # how often the step function was traced (compiled)
         vg = value_and_grad(cfg)
         loss = make_loss(cfg)
@@ -373,6 +393,8 @@ class Tuner:
             if cfg.resample:
                 key = jax.random.fold_in(minibatch_key, state.step)
                 train = sample_scenarios(key, cfg.n_train, cfg.ranges, dtype=self.dtype)
+                if self.sharding is not None:
+                    train = jax.lax.with_sharding_constraint(train, self.sharding)
             z, opt_state, J, finite = jax.vmap(one_start, in_axes=(0, 0, None))(
                 state.z, state.opt_state, train
             )

@@ -11,6 +11,7 @@ import time
 from typing import Any
 
 from . import common
+from .common import BadInput
 
 
 def add_parser(sub: Any, system_cls: Any) -> None:
@@ -39,6 +40,34 @@ def add_parser(sub: Any, system_cls: Any) -> None:
         default=1024,
         help="scenarios per call (1024)",
     )
+    d = bat.add_argument_group(
+        "processes (one batch over several processes or hosts, with jax.distributed; process 0 "
+        "writes the outputs)"
+    )
+    d.add_argument(
+        "--coordinator",
+        metavar="HOST:PORT",
+        help=f"address of process 0 (or ${_ENV['coordinator']})",
+    )
+    d.add_argument(
+        "--num-processes",
+        type=common.positive_int("--num-processes"),
+        help=f"number of processes (or ${_ENV['num_processes']})",
+    )
+    d.add_argument(
+        "--process-id", type=int, help=f"this process, 0 .. N-1 (or ${_ENV['process_id']})"
+    )
+    d.add_argument(
+        "--distributed",
+        action="store_true",
+        help="join a cluster JAX detects by itself (e.g. SLURM), without the three above",
+    )
+    d.add_argument(
+        "--join-timeout",
+        type=common.finite("--join-timeout"),
+        default=60.0,
+        help="seconds to wait for the coordinator (60)",
+    )
     o = bat.add_argument_group("output")
     o.add_argument("--out", metavar="FILE.csv", help="one row per scenario: parameters, metrics")
     o.add_argument("--summary", metavar="FILE.json", help="summary statistics as JSON")
@@ -46,6 +75,83 @@ def add_parser(sub: Any, system_cls: Any) -> None:
     o.add_argument(
         "--worst", type=common.positive_int("--worst"), default=5, help="worst cases listed"
     )
+
+
+_ENV = {
+    "coordinator": "BSMC_COORDINATOR",
+    "num_processes": "BSMC_NUM_PROCESSES",
+    "process_id": "BSMC_PROCESS_ID",
+}
+
+
+def _processes(args: argparse.Namespace) -> dict | None:
+    """The multi-process settings from the options, else the environment; ``None`` for a
+    single process. Raises :class:`BadInput` for an impossible combination."""
+    given = {}
+    for key, env in _ENV.items():
+        v = getattr(args, key)
+        if v is None and os.environ.get(env) is not None:
+            v = os.environ[env]
+            if key != "coordinator":
+                try:
+                    v = int(v)
+                except ValueError:
+                    raise BadInput(f"${env} must be an integer, got {v!r}") from None
+        given[key] = v
+    if all(v is None for v in given.values()):
+        return {} if args.distributed else None
+    missing = [k for k, v in given.items() if v is None]
+    if missing:
+        opt = "--" + missing[0].replace("_", "-")
+        raise BadInput(f"{opt} is needed with the other process options (or ${_ENV[missing[0]]})")
+    n, pid, coord = given["num_processes"], given["process_id"], given["coordinator"]
+    if n < 1:
+        raise BadInput(f"--num-processes must be >= 1, got {n}")
+    if not 0 <= pid < n:
+        raise BadInput(f"--process-id {pid} is out of range for --num-processes {n} (0..{n - 1})")
+    host, sep, port = coord.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise BadInput(f"--coordinator {coord!r}: expected HOST:PORT")
+    if args.join_timeout <= 0:
+        raise BadInput(f"--join-timeout must be > 0, got {args.join_timeout}")
+    return given
+
+
+def _wait_for(host: str, port: int, timeout: float) -> bool:
+    import socket
+
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            with socket.create_connection((host, port), timeout=1.0):
+                return True
+        except OSError:
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(0.2)
+
+
+def join_processes(args: argparse.Namespace, procs: dict) -> None:
+    """``jax.distributed.initialize`` with the given settings (or JAX's auto-detection)."""
+    import jax
+
+    if procs:
+        host, _, port = procs["coordinator"].rpartition(":")
+        if procs["process_id"] != 0 and not _wait_for(host, int(port), args.join_timeout):
+            raise BadInput(
+                f"--coordinator {procs['coordinator']}: no process 0 answered within "
+                f"{args.join_timeout:g} s"
+            )
+    try:
+        jax.distributed.initialize(
+            coordinator_address=procs.get("coordinator"),
+            num_processes=procs.get("num_processes"),
+            process_id=procs.get("process_id"),
+            initialization_timeout=max(1, round(args.join_timeout)),
+        )
+    except (RuntimeError, ValueError) as e:
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise BadInput(f"cannot join the other processes: {first}") from None
 
 
 def _range_names(S: Any) -> list[str]:
@@ -187,6 +293,9 @@ def run(args: argparse.Namespace, system_cls: Any) -> int:
     spec = common.load_spec(args, S)
 
     ranges = common.load_ranges(args, S)
+    procs = _processes(args)
+    if procs is not None:
+        join_processes(args, procs)
     ctrl, plant, dtype, label = common.setup(args, spec)
 
     import json
@@ -194,6 +303,8 @@ def run(args: argparse.Namespace, system_cls: Any) -> int:
     import jax
 
     from ..io.files import atomic_write_bytes
+
+    lead = jax.process_index() == 0  # only process 0 writes and reports
     from ..sim.batch import batch_result_from_chunks, simulate_batch, summarize
     from ..sim.loop import num_steps
     from ..sim.sampler import sample_scenarios
@@ -213,8 +324,9 @@ def run(args: argparse.Namespace, system_cls: Any) -> int:
             limits=common.limits_of(args, spec, S),
             plant=plant,
             chunk=args.chunk,
-            progress=Progress(args.n, steps),
+            progress=Progress(args.n, steps) if lead else None,
             sink=finished,
+            devices=jax.devices() if jax.process_count() > 1 else None,
         )
     except KeyboardInterrupt:
         if not finished:
@@ -244,8 +356,15 @@ def run(args: argparse.Namespace, system_cls: Any) -> int:
         "gains": args.gains,
         "bounds": common.bounds_of(args, S),
         "ranges": ranges.to_json(),
-        "devices": [str(d) for d in jax.local_devices()],
+        "devices": [str(d) for d in jax.devices()],
+        "processes": jax.process_count(),
     }
+    if not lead:
+        print(
+            f"process {jax.process_index()} of {jax.process_count()}: {n_done} scenarios done; "
+            "process 0 writes the outputs"
+        )
+        return 130 if interrupted else 0
     if out is not None:
         atomic_write_bytes(out, batch_csv_bytes(scenarios, result, n_done, S()))
     if summary_path is not None:

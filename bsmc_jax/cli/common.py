@@ -15,6 +15,8 @@ from typing import Any, NamedTuple, NoReturn
 
 EXIT_BAD_INPUT = 2
 CACHE_ENV = "BSMC_CACHE_DIR"
+HOST_DEVICES_ENV = "BSMC_HOST_DEVICES"
+_HOST_FLAG = "--xla_force_host_platform_device_count"
 PLOT_FORMATS = (".png", ".pdf", ".svg")
 
 
@@ -188,6 +190,38 @@ def enable_compilation_cache() -> None:
     jax.config.update("jax_compilation_cache_dir", cache)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+def configure_host_devices() -> int | None:
+    """Ask XLA for one CPU device per core before JAX's backend starts.
+
+    XLA runs one program on one thread of the CPU; the batch and the tuner use more cores
+    only through more devices, over which they shard their scenarios. The count is
+    ``$BSMC_HOST_DEVICES`` (a positive integer; ``1`` turns this off) or the number of
+    cores; a count already set in ``$XLA_FLAGS`` is left alone. Returns the count set, or
+    ``None`` when nothing was changed.
+
+    Raises:
+        BadInput: ``$BSMC_HOST_DEVICES`` is not a positive integer.
+    """
+    flags = os.environ.get("XLA_FLAGS", "")
+    if _HOST_FLAG in flags:
+        return None
+    text = os.environ.get(HOST_DEVICES_ENV)
+    if text is None:
+        n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+        n = n or 1
+    else:
+        try:
+            n = int(text)
+        except ValueError:
+            n = 0
+        if n < 1:
+            raise BadInput(f"${HOST_DEVICES_ENV} must be a positive integer, got {text!r}")
+    if n == 1:
+        return None
+    os.environ["XLA_FLAGS"] = f"{flags} {_HOST_FLAG}={n}".strip()
+    return n
 
 
 def fmt(v: Any) -> str:

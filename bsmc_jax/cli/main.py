@@ -14,7 +14,7 @@ import sys
 from typing import Any
 
 from . import batch, reproduce, simulate
-from .common import EXIT_BAD_INPUT, BadInput, Parser
+from .common import EXIT_BAD_INPUT, BadInput, Parser, configure_host_devices
 
 #: Entry-point group of command plug-ins: objects with ``name``, ``add_parser(sub,
 #: system_cls)`` and ``run(args, system_cls)``.
@@ -69,6 +69,7 @@ def build_parser(system_cls: Any = None, plugins: list[Any] | None = None) -> Pa
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     try:
+        configure_host_devices()
         system_cls = _system_from_argv(argv)
         plugins = _plugins()
         parser = build_parser(system_cls, plugins)

@@ -91,6 +91,16 @@ def _take(tree: Any, idx: np.ndarray) -> Any:
     return jax.tree.map(lambda a: np.asarray(a)[idx], tree)
 
 
+def _put(tree: Any, sharding: NamedSharding) -> Any:
+    """Place host arrays on ``sharding``; across processes each one fills its own shards
+    from its (identical) copy of the batch."""
+    if sharding.is_fully_addressable:
+        return jax.device_put(tree, sharding)
+    return jax.tree.map(
+        lambda a: jax.make_array_from_callback(a.shape, sharding, lambda i, a=a: a[i]), tree
+    )
+
+
 def _to_host(tree: Any) -> Any:
     def get(a):
         if isinstance(a, jax.Array) and not a.is_fully_addressable:
@@ -181,7 +191,7 @@ def simulate_batch(
     parts = [] if sink is None else sink
     for start in range(0, B, chunk):
         idx = np.minimum(np.arange(start, start + chunk), B - 1)
-        sc = jax.device_put(_take(scenarios, idx), sharding)
+        sc = _put(_take(scenarios, idx), sharding)
         out = _run_chunk(
             controller, sc, plant, limits, bands, n=n, dt=float(dt), mode=mode, features=features
         )

@@ -1,0 +1,102 @@
+"""Every core: the CLI asks XLA for one CPU device per core before JAX starts, the batch and the
+tuner shard their scenarios over them, and the results equal the one-device run."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+from bsmc_jax.cli import main
+from bsmc_jax.cli.common import BadInput, configure_host_devices
+
+FLAG = "--xla_force_host_platform_device_count"
+
+
+def test_count_follows_the_cores_unless_set(monkeypatch):
+    monkeypatch.delenv("XLA_FLAGS", raising=False)
+    monkeypatch.delenv("BSMC_HOST_DEVICES", raising=False)
+    cores = len(os.sched_getaffinity(0))
+    got = configure_host_devices()
+    if cores > 1:
+        assert got == cores and os.environ["XLA_FLAGS"] == f"{FLAG}={cores}"
+    monkeypatch.setenv("XLA_FLAGS", f"{FLAG}=3 --xla_cpu_foo")
+    assert configure_host_devices() is None and os.environ["XLA_FLAGS"] == f"{FLAG}=3 --xla_cpu_foo"
+    monkeypatch.setenv("XLA_FLAGS", "")
+    monkeypatch.setenv("BSMC_HOST_DEVICES", "1")
+    assert configure_host_devices() is None and os.environ["XLA_FLAGS"] == ""
+    monkeypatch.setenv("BSMC_HOST_DEVICES", "4")
+    assert configure_host_devices() == 4 and os.environ["XLA_FLAGS"] == f"{FLAG}=4"
+    for bad in ("0", "two", "-1"):
+        monkeypatch.setenv("XLA_FLAGS", "")
+        monkeypatch.setenv("BSMC_HOST_DEVICES", bad)
+        with pytest.raises(BadInput, match="BSMC_HOST_DEVICES must be a positive integer"):
+            configure_host_devices()
+
+
+def test_bad_device_count_is_one_line_status_2(monkeypatch, capsys):
+    monkeypatch.setenv("XLA_FLAGS", "")
+    monkeypatch.setenv("BSMC_HOST_DEVICES", "many")
+    assert main(["simulate", "--T", "1", "--dt", "0.01"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["bsmc: error: $BSMC_HOST_DEVICES must be a positive integer, got 'many'"]
+
+
+def _batch(tmp_path, name, devices):
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    env |= {"BSMC_HOST_DEVICES": str(devices), "BSMC_CACHE_DIR": "off"}
+    out, summary = tmp_path / f"{name}.csv", tmp_path / f"{name}.json"
+    res = subprocess.run(
+        [sys.executable, "-m", "bsmc_jax", "batch", "--n", "7", "--T", "1", "--dt", "0.01",
+         "--chunk", "4", "--out", str(out), "--summary", str(summary)],  # fmt: skip
+        capture_output=True, text=True, env=env, timeout=300,
+    )  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    return out.read_text(), json.loads(summary.read_text())
+
+
+@pytest.mark.slow
+def test_cli_batch_on_two_host_devices_equals_one(tmp_path):
+    csv2, s2 = _batch(tmp_path, "two", 2)
+    csv1, s1 = _batch(tmp_path, "one", 1)
+    assert len(s2["settings"]["devices"]) == 2 and len(s1["settings"]["devices"]) == 1
+    assert csv2 == csv1  # written to 10 significant digits
+    # The two programs are compiled for other per-device shapes, so the last bits may differ.
+    for key, st in s1["metrics"].items():
+        for k, v in st.items():
+            if v is None:
+                assert s2["metrics"][key][k] is None
+            else:
+                assert s2["metrics"][key][k] == pytest.approx(v, rel=1e-12, abs=1e-15), key
+
+
+@pytest.mark.slow
+def test_tuner_sharded_over_two_devices_equals_one():
+    code = textwrap.dedent(
+        """
+        import jax, numpy as np
+        jax.config.update("jax_enable_x64", True)
+        import tuning.tuner as tt
+        assert len(jax.devices()) == 2, jax.devices()
+        cfg = tt.TuneConfig(n_train=4, n_val=4, T=1.0, dt=0.01, steps=2, val_every=1)
+        sharded = tt.tune(cfg)
+        t = tt.Tuner(cfg)
+        assert t.sharding is not None and len(t.train.x0.sharding.device_set) == 2
+        tt.batch_sharding = lambda n: None
+        single = tt.tune(cfg)
+        for a, b in ((sharded.history.train_cost, single.history.train_cost),
+                     (sharded.history.val_cost, single.history.val_cost)):
+            np.testing.assert_allclose(a, b, rtol=1e-12)
+        np.testing.assert_allclose(sharded.gains.eta, single.gains.eta, rtol=1e-10)
+        print("ok")
+        """
+    )
+    env = dict(os.environ, XLA_FLAGS=f"{FLAG}=2")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
+                         timeout=600)  # fmt: skip
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert out.stdout.strip().endswith("ok")
