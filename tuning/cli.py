@@ -561,6 +561,7 @@ def run(args: argparse.Namespace, S) -> int:
             "jax": jax.__version__,
             "optax": optax.__version__,
             "machine": f"{platform.node()} {platform.machine()}, {jax.default_backend()}",
+            "devices": len(jax.local_devices()),
             "command": " ".join(["bsmc", *argv[1:]]) if argv else "bsmc tune",
             "seed": cfg.seed,
             "steps": result.steps_done,

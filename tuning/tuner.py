@@ -267,7 +267,26 @@ def controller(theta: jax.Array, cfg: TuneConfig) -> BSMC:
 
 
 def batch_parts(theta: jax.Array, scenarios, cfg: TuneConfig) -> ScenarioCost:
-    """Per-scenario objective parts for gains ``theta`` (8,), vmapped over ``scenarios``."""
+    """Per-scenario objective parts for gains ``theta`` (8,), vmapped over ``scenarios``.
+
+    With several local devices (and a batch that divides evenly) each device simulates its
+    share (``shard_map``): the partitioner, left to itself, runs the reverse-mode scan of a
+    sharded batch about 45 times slower than one device (measured on the 2-core CPU)."""
+    sharding = batch_sharding(scenarios.x0.shape[0])
+    if sharding is None:
+        return _local_parts(theta, scenarios, cfg)
+    from jax.sharding import PartitionSpec as P
+
+    return jax.shard_map(
+        lambda th, sc: _local_parts(th, sc, cfg),
+        mesh=sharding.mesh,
+        in_specs=(P(), P("batch")),
+        out_specs=P("batch"),
+        check_vma=False,  # the scan's initial carry is per-device but built from constants
+    )(theta, scenarios)
+
+
+def _local_parts(theta: jax.Array, scenarios, cfg: TuneConfig) -> ScenarioCost:
     ctrl = controller(theta, cfg)
     plant = ctrl.system
     limits = cfg.limits
@@ -405,7 +424,21 @@ class Tuner:
             return J, parts
 
         self.step = jax.jit(step)
-        self.evaluate = jax.jit(evaluate)
+        self._evaluate = jax.jit(evaluate)
+
+    def place(self, tree):
+        """``tree`` replicated on the devices the batch is sharded over (as the step returns
+        its state), so that the compiled step and evaluation are reused, not recompiled for
+        another input placement."""
+        if self.sharding is None:
+            return tree
+        from jax.sharding import NamedSharding, PartitionSpec
+
+        return jax.device_put(tree, NamedSharding(self.sharding.mesh, PartitionSpec()))
+
+    def evaluate(self, z, scenarios):
+        """Objective and parts of the starts ``z`` (K, 8) on ``scenarios``."""
+        return self._evaluate(self.place(z), scenarios)
 
     def snapshot(self, state: TrainState, best: dict, hist: History) -> None:
         """Remember the last completely finished step (for an interrupt)."""
@@ -424,7 +457,7 @@ class Tuner:
         )
         z = jnp.asarray(z, self.dtype)
         opt_state = jax.vmap(self.opt.init)(z)
-        return TrainState(z=z, opt_state=opt_state, step=jnp.asarray(0, jnp.int32))
+        return self.place(TrainState(z=z, opt_state=opt_state, step=jnp.asarray(0, jnp.int32)))
 
 
 def tune(
@@ -458,6 +491,7 @@ def tune(
         if ck is None:
             raise TuneError("--resume needs --checkpoint DIR")
         state, best, hist = load_checkpoint(ck, cfg, state)
+        state = tuner.place(state)
 
     def validate(state: TrainState, step: int) -> dict:
         J, parts = tuner.evaluate(state.z, tuner.val)
