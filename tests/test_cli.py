@@ -168,7 +168,7 @@ def batch_run(tmp):
             "--dt",
             "0.02",
             "--chunk",
-            "5",
+            "6",  # a multiple of one and of two host devices (chunks round up to that)
             "--out",
             "m.csv",
             "--summary",
@@ -302,7 +302,7 @@ def test_interrupted_batch_keeps_finished_chunks(tmp):
         cwd=tmp,
     )
     seen = b""
-    while b" 5/40" not in seen:
+    while b" 6/40" not in seen:
         ch = p.stderr.read(1)
         assert ch, "batch ended before its first chunk was reported"
         seen += ch
@@ -314,4 +314,4 @@ def test_interrupted_batch_keeps_finished_chunks(tmp):
     rows = (tmp / "part.csv").read_text().splitlines()[1:]
     summary = json.loads((tmp / "part.json").read_text())
     assert summary["interrupted"] is True
-    assert 5 <= len(rows) < 40 and len(rows) % 5 == 0 and summary["n"] == len(rows)
+    assert 6 <= len(rows) < 40 and len(rows) % 6 == 0 and summary["n"] == len(rows)

@@ -38,7 +38,7 @@ def add_parser(sub: Any, system_cls: Any) -> None:
         "--chunk",
         type=common.positive_int("--chunk"),
         default=1024,
-        help="scenarios per call (1024)",
+        help="scenarios per call, rounded up to a multiple of the device count (1024)",
     )
     d = bat.add_argument_group(
         "processes (one batch over several processes or hosts, with jax.distributed; process 0 "
