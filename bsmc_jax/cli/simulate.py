@@ -228,7 +228,7 @@ def run(args: argparse.Namespace, system_cls: Any) -> int:
     from ..io.files import atomic_write_bytes
     from ..metrics.signal import trajectory_metrics
     from ..sim.batch import scenario_from_columns
-    from ..sim.loop import Status, simulate
+    from ..sim.loop import STATUS_HELP, Status, simulate
     from ..sim.scenario import Scenario
 
     if replay is not None:
@@ -268,7 +268,7 @@ def run(args: argparse.Namespace, system_cls: Any) -> int:
     print(metrics_table(m, disturbed, S))
     if bool(traj.diverged):
         st = Status(int(traj.status))
-        why = st.name.lower().replace("_", " ")
+        why = STATUS_HELP[st].removeprefix("diverged: ")
         if st == Status.STATE_BOUND:
             why += f" ({S.state_names[int(traj.bound)]})"
         print(f"DIVERGED at t = {float(traj.t_diverged):.4g} s: {why} (state frozen from then on)")

@@ -217,13 +217,6 @@ class System(abc.ABC):
         return cls.state_names.index(name)
 
     @classmethod
-    def output(cls, name: str) -> Output:
-        for o in cls.outputs:
-            if o.name == name:
-                return o
-        raise KeyError(name)
-
-    @classmethod
     def bounded_states(cls) -> tuple[int, ...]:
         """Indices of the states with a finite default divergence bound."""
         return tuple(i for i, b in enumerate(cls.bounds) if math.isfinite(b))
