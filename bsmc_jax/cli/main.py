@@ -50,13 +50,15 @@ def build_parser(system_cls: Any = None, plugins: list[Any] | None = None) -> Pa
     from ..systems import CartPole
 
     system_cls = CartPole if system_cls is None else system_cls
-    Parser.system_cls = system_cls
-    parser = Parser(
+    # A parser class of this system's own, so its error messages can name its states
+    # (argparse builds the sub-parsers from the class, not from an instance).
+    parser_cls = type("Parser", (Parser,), {"system_cls": system_cls})
+    parser = parser_cls(
         prog="bsmc",
         description="Simulate and tune backstepping sliding-mode control (BSMC) of "
         "underactuated systems: the cart-pendulum, the overhead crane and the TORA.",
     )
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=Parser)
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=parser_cls)
     simulate.add_parser(sub, system_cls)
     batch.add_parser(sub, system_cls)
     reproduce.add_parser(sub, system_cls)

@@ -132,9 +132,6 @@ class ScenarioRanges:
     def __repr__(self) -> str:
         return f"ScenarioRanges({self._system.name!r}, {self._values})"
 
-    def replace(self, **ranges: Range) -> ScenarioRanges:
-        return ScenarioRanges(self._system, **(self._values | ranges))
-
     def to_json(self) -> dict[str, list[float]]:
         return {k: [float(a) for a in v] for k, v in self._values.items()}
 
