@@ -171,7 +171,7 @@ def scenario_cost(
     init, step, _ = closed_loop(
         controller, scenario, plant, limits, dt=dt, mode=mode, features=features
     )
-    dtype = init.x.dtype
+    dtype = init.t_diverged.dtype
     x0 = init.x
     soft = SoftSettling(tau_t=objective.tau_t, tau_e=objective.tau_e, dt=dt)
     states = [o.state for o in plant.outputs]

@@ -39,7 +39,10 @@ _WINDOWS = 3
 
 
 class SignalAccumulator(NamedTuple):
-    """Running state of :func:`signal_metrics` for one signal on one window."""
+    """Running state of :func:`signal_metrics` for every (window, output) pair at once.
+
+    Each field has shape ``(K,)``, ``K = 3 × outputs``, window-major: one fused update per
+    field per step, whatever the number of outputs and windows, instead of one per pair."""
 
     started: Array
     e_a: Array
@@ -56,12 +59,13 @@ class SignalAccumulator(NamedTuple):
     settle: Settling
 
 
-def _acc_init(dtype) -> SignalAccumulator:
+def _acc_init(dtype, K: int) -> SignalAccumulator:
     def c(v):
-        return jnp.asarray(v, dtype)
+        return jnp.full((K,), v, dtype)
 
+    settle = settling_init(dtype)
     return SignalAccumulator(
-        started=jnp.array(False),
+        started=jnp.zeros((K,), bool),
         e_a=c(0.0),
         t_a=c(0.0),
         band=c(0.0),
@@ -73,16 +77,22 @@ def _acc_init(dtype) -> SignalAccumulator:
         t_in10=c(jnp.nan),
         opp=c(-1.0),
         t_opp=c(jnp.nan),
-        settle=settling_init(dtype)._replace(t_after_out=c(jnp.nan)),
+        settle=Settling(
+            any_out=jnp.broadcast_to(settle.any_out, (K,)),
+            t_after_out=c(jnp.nan),
+            last_out=jnp.broadcast_to(settle.last_out, (K,)),
+            lse=None,
+        ),
     )
 
 
 def _acc_update(
-    acc: SignalAccumulator, w: Array, t: Array, t_next: Array, e: Array, b_abs
+    acc: SignalAccumulator, w: Array, t: Array, t_next: Array, e: Array, b_abs: Array
 ) -> SignalAccumulator:
     start = w & ~acc.started
     e_a = jnp.where(start, e, acc.e_a)
     a = jnp.abs(e)
+    abs_ea = jnp.abs(e_a)
     band = jnp.where(start, jnp.maximum(0.02 * a, b_abs), acc.band)
     new_peak = w & (a > acc.P)
     opp = w & (e * jnp.sign(e_a) < 0) & (a > acc.opp)
@@ -96,8 +106,8 @@ def _acc_update(
         e_min=jnp.where(w, jnp.minimum(acc.e_min, e), acc.e_min),
         P=jnp.where(new_peak, a, acc.P),
         t_P=jnp.where(new_peak, t, acc.t_P),
-        t_in90=jnp.where(w & nan(acc.t_in90) & (a <= 0.9 * jnp.abs(e_a)), t, acc.t_in90),
-        t_in10=jnp.where(w & nan(acc.t_in10) & (a <= 0.1 * jnp.abs(e_a)), t, acc.t_in10),
+        t_in90=jnp.where(w & nan(acc.t_in90) & (a <= 0.9 * abs_ea), t, acc.t_in90),
+        t_in10=jnp.where(w & nan(acc.t_in10) & (a <= 0.1 * abs_ea), t, acc.t_in10),
         opp=jnp.where(opp, a, acc.opp),
         t_opp=jnp.where(opp, t, acc.t_opp),
         settle=settling_update(acc.settle, w, t_next, a, band),
@@ -105,6 +115,7 @@ def _acc_update(
 
 
 def _acc_finish(acc: SignalAccumulator, t_rest10: Array, t_rest90: Array) -> SignalMetrics:
+    """The metrics of every pair, each field of shape ``(K,)``."""
     nan = jnp.asarray(jnp.nan, acc.P.dtype)
     displaced = jnp.abs(acc.e_a) >= 0.1 * acc.P
     rise = jnp.where(displaced, acc.t_in10 - acc.t_in90, t_rest90 - t_rest10)
@@ -126,14 +137,15 @@ def _acc_finish(acc: SignalAccumulator, t_rest10: Array, t_rest90: Array) -> Sig
 
 
 class _Streams(NamedTuple):
-    """Accumulators: every window × every output (window-major), and the input's."""
+    """Accumulators: every window × every output, and the input's."""
 
-    signals: tuple[SignalAccumulator, ...]
+    signals: SignalAccumulator
     u: InputAccumulator
 
 
-def _windows(scenario, t: Array) -> tuple[Array, Array, Array]:
-    return (t < scenario.t_on, t >= scenario.t_on, t >= scenario.t_off)
+def _windows(scenario, t: Array) -> Array:
+    """Transient, disturbance and recovery window masks at ``t``, shape ``(3,)``."""
+    return jnp.stack([t < scenario.t_on, t >= scenario.t_on, t >= scenario.t_off])
 
 
 class StreamResult(NamedTuple):
@@ -171,26 +183,22 @@ def stream_metrics(
     init, step, sample_at = closed_loop(
         controller, scenario, plant, limits, dt=dt, mode=mode, features=features
     )
-    dtype = init.x.dtype
+    dtype = init.t_diverged.dtype
     outputs = plant.outputs
     n_out = len(outputs)
     bands = tuple(o.band for o in outputs) if bands is None else tuple(bands)
-    # (state index, window kind, band) of each accumulator, window-major.
-    pairs = tuple(
-        (o.state, kind, b) for kind in range(_WINDOWS) for o, b in zip(outputs, bands, strict=True)
-    )
+    K = _WINDOWS * n_out  # accumulators, window-major
+    b_abs = jnp.asarray(bands * _WINDOWS, dtype)
     n_rise = 2 * n_out  # the transient and disturbance windows need rise times
 
     def observe(streams: _Streams, smp: Sample, i: Array, applied: Array) -> _Streams:
         t_next = (i + 1).astype(dtype) * dt
-        wins = _windows(scenario, smp.t)
-        signals = tuple(
-            _acc_update(acc, wins[kind], smp.t, t_next, smp.x[idx], b)
-            for acc, (idx, kind, b) in zip(streams.signals, pairs, strict=True)
-        )
+        w = jnp.repeat(_windows(scenario, smp.t), n_out)
+        e = jnp.tile(jnp.stack([smp.x[o.state] for o in outputs]), _WINDOWS)
+        signals = _acc_update(streams.signals, w, smp.t, t_next, e, b_abs)
         return _Streams(signals=signals, u=input_update(streams.u, smp.u, dt, applied, i == 0))
 
-    streams0 = _Streams(signals=tuple(_acc_init(dtype) for _ in pairs), u=input_init(dtype))
+    streams0 = _Streams(signals=_acc_init(dtype, K), u=input_init(dtype))
     C = max(1, math.ceil(n / N_SEGMENTS))
     n_full, rem = divmod(n, C)
 
@@ -200,14 +208,14 @@ def stream_metrics(
         return (carry, observe(streams, smp, i, jnp.array(True))), None
 
     def segment(state, j):
-        peaks = jnp.stack([state[1].signals[k].P for k in range(n_rise)])
+        peaks = state[1].signals.P[:n_rise]
         new_state, _ = jax.lax.scan(plain_step, state, j * C + jnp.arange(C))
         return new_state, (state[0], peaks)
 
     # Whole segments, then the shorter last one (if any): no per-step masking.
     state, (checkpoints, seg_peaks) = jax.lax.scan(segment, (init, streams0), jnp.arange(n_full))
     if rem:
-        last_peaks = jnp.stack([state[1].signals[k].P for k in range(n_rise)])
+        last_peaks = state[1].signals.P[:n_rise]
         checkpoints = jax.tree.map(
             lambda a, b: jnp.concatenate([a, b[None]]), checkpoints, state[0]
         )
@@ -237,16 +245,17 @@ def stream_metrics(
         (_, found), _ = jax.lax.scan(body, (start, jnp.asarray(jnp.nan, dtype)), jnp.arange(C))
         return jnp.where(jnp.isnan(found), final.t, found)
 
-    peaks = jnp.stack([streams.signals[k].P for k in range(n_rise)])
+    peaks = streams.signals.P[:n_rise]
     ks = jnp.arange(n_rise)
     levels = jnp.concatenate([0.1 * peaks, 0.9 * peaks])
     crossings = jax.vmap(first_crossing)(jnp.concatenate([ks, ks]), levels)
     t10, t90 = crossings[:n_rise], crossings[n_rise:]
 
-    sig = [
-        _acc_finish(acc, t10[k], t90[k]) if k < n_rise else _acc_finish(acc, 0.0, 0.0)
-        for k, acc in enumerate(streams.signals)
-    ]
+    zeros = jnp.zeros((K - n_rise,), dtype)
+    done = _acc_finish(
+        streams.signals, jnp.concatenate([t10, zeros]), jnp.concatenate([t90, zeros])
+    )
+    sig = [jax.tree.map(lambda v, k=k: v[k], done) for k in range(K)]
     metrics = TrajectoryMetrics(
         names=tuple(o.name for o in outputs),
         signals=tuple(sig[:n_out]),
@@ -261,7 +270,7 @@ def stream_metrics(
         singular=is_singular(carry, limits),
         min_abs_coeff=carry.min_abs_coeff,
         max_abs_u_demand=carry.max_abs_u_demand,
-        recovery_window=streams.signals[2 * n_out].started,
+        recovery_window=streams.signals.started[2 * n_out],
         status=final_status(carry, limits),
         bound=carry.bound,
     )

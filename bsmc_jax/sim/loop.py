@@ -163,31 +163,38 @@ class Trajectory(NamedTuple):
 
 
 def rk4_step(
-    f: Callable[[Array, Array, float], Array],
+    f: Callable[[Array, Any, float], Any],
     t: Array,
-    x: Array,
+    x: Any,
     dt: float,
-    k1: Array | None = None,
-) -> Array:
+    k1: Any | None = None,
+) -> Any:
     """One classical Runge–Kutta step of ``ẋ = f(t, x)``.
 
     ``f(t, x, c)`` also receives the stage's offset ``c ∈ {0, ½, 1}`` as a fraction of ``dt``
     (a Python float), so a vector field can use values precomputed per stage; ``k1 = f(t, x,
-    0)`` may be passed in when the caller already has it. This is the integrator every
-    simulation runs.
+    0)`` may be passed in when the caller already has it. ``x`` may be an array or any pytree
+    of arrays (the simulator passes the state as a tuple of its components, so that XLA keeps
+    each one in its own buffer). This is the integrator every simulation runs.
     """
+
+    def axpy(a: Any, y: Any, c: float) -> Any:
+        return jax.tree.map(lambda ai, yi: ai + c * yi, a, y)
+
     h = 0.5 * dt
     k1 = f(t, x, 0.0) if k1 is None else k1
-    k2 = f(t + h, x + h * k1, 0.5)
-    k3 = f(t + h, x + h * k2, 0.5)
-    k4 = f(t + dt, x + dt * k3, 1.0)
-    return x + dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    k2 = f(t + h, axpy(x, k1, h), 0.5)
+    k3 = f(t + h, axpy(x, k2, h), 0.5)
+    k4 = f(t + dt, axpy(x, k3, dt), 1.0)
+    return jax.tree.map(
+        lambda xi, a, b, c, d: xi + dt / 6.0 * (a + 2.0 * b + 2.0 * c + d), x, k1, k2, k3, k4
+    )
 
 
 class Carry(NamedTuple):
     """The closed loop's state between steps."""
 
-    x: Array
+    x: tuple[Array, ...]  # the state's components (stack them for the state vector)
     waves: tuple[Array, Array]  # (cos, sin) of the scenario's sinusoid angles at this step
     diverged: Array
     status: Array  # the divergence reason (Status), 0 while live
@@ -326,19 +333,20 @@ def closed_loop(
         (c, s), (cr, sr) = waves, rot
         return c * cr - s * sr, s * cr + c * sr
 
-    def rates(x: Array, u: Array, t: Array, cos_waves: Array) -> Array:
+    def rates(x: tuple, u: Array, t: Array, cos_waves: Array) -> tuple:
         force, d2, d4 = scenario.forcing(t, cos_waves)
         if features.deltas:
-            return true_plant.dynamics(x, u + force, d2, d4)
-        return true_plant.dynamics(x, u + force)
+            return tuple(true_plant.dynamics(jnp.stack(x), u + force, d2, d4))
+        return tuple(true_plant.dynamics(jnp.stack(x), u + force))
 
-    def control(x: Array, t: Array, noise: Array | None) -> tuple[Array, ControlOutput]:
+    def control(x: tuple, t: Array, noise: Array | None) -> tuple[Array, ControlOutput]:
+        x = jnp.stack(x)
         out = controller(x if noise is None else x + noise, t)
         return jnp.clip(out.u, -u_max, u_max), out
 
     def advance(
-        x: Array, t: Array, u: Array, noise: Array | None, waves: tuple[Array, Array]
-    ) -> tuple[Array, Array, tuple[Array, Array]]:
+        x: tuple, t: Array, u: Array, noise: Array | None, waves: tuple[Array, Array]
+    ) -> tuple[tuple, Array, tuple[Array, Array]]:
         """RK4 step; returns the new state, whether the law stayed in its domain, and the
         sinusoids' (cos, sin) at the next step.
 
@@ -348,7 +356,7 @@ def closed_loop(
         cos_at = {0.0: waves[0], 0.5: mid[0], 1.0: end[0]}  # by stage offset / dt
         oks = []
 
-        def f(tt: Array, xx: Array, offset: float) -> Array:
+        def f(tt: Array, xx: tuple, offset: float) -> tuple:
             if mode == "sampled":
                 return rates(xx, u, tt, cos_at[offset])
             u_stage, out = control(xx, tt, noise)
@@ -373,7 +381,7 @@ def closed_loop(
         live = ~carry.diverged
         return Sample(
             t=t,
-            x=carry.x,
+            x=jnp.stack(carry.x),
             u=jnp.where(live, u, jnp.zeros_like(u)),
             s=jnp.where(live, out.s, jnp.zeros_like(out.s)),
             coeff=out.coeff,
@@ -400,11 +408,12 @@ def closed_loop(
         live = ~carry.diverged
         x_next, law_ok, waves = advance(carry.x, t, u, noise, carry.waves)
         exceeded = [jnp.abs(x_next[j]) >= b for j, b in zip(bounded, bound_values, strict=True)]
-        bad, code, which = verdict(~jnp.all(jnp.isfinite(x_next)), ~law_ok | ~out.ok, exceeded)
+        finite = functools.reduce(jnp.logical_and, [jnp.isfinite(v) for v in x_next])
+        bad, code, which = verdict(~finite, ~law_ok | ~out.ok, exceeded)
         diverged = carry.diverged | bad
         now = bad & live
         new_carry = Carry(
-            x=jnp.where(diverged, carry.x, x_next),
+            x=tuple(jnp.where(diverged, a, b) for a, b in zip(carry.x, x_next, strict=True)),
             waves=waves,
             diverged=diverged,
             status=jnp.where(now, code, carry.status),
@@ -430,7 +439,7 @@ def closed_loop(
         [jnp.abs(x0[j]) >= b for j, b in zip(bounded, bound_values, strict=True)],
     )
     init = Carry(
-        x=x0,
+        x=tuple(x0[j] for j in range(x0.shape[0])),
         waves=(jnp.cos(alpha), jnp.sin(alpha)),
         diverged=bad0,
         status=jnp.where(bad0, code0, jnp.int32(Status.OK)),

@@ -32,6 +32,8 @@ import numpy as np
 from jax import Array
 from jax.typing import ArrayLike
 
+from .. import fastmath as fm
+
 
 @dataclasses.dataclass(frozen=True)
 class Output:
@@ -267,10 +269,10 @@ class TanProduct:
     :class:`System` and define ``Gamma1(z1, z2)``."""
 
     def y2_drift(self, xi: Any) -> Array:
-        return self.Gamma1(xi[2], xi[3]) * jnp.tan(xi[2])
+        return self.Gamma1(xi[2], xi[3]) * fm.tan(xi[2])
 
     def virtual_control(self, xi: Any, v: Array, z2_hat: Array) -> Array:
-        return jnp.arctan(v / self.Gamma1(xi[2], z2_hat))
+        return fm.arctan(v / self.Gamma1(xi[2], z2_hat))
 
 
 def unstack(v: Array) -> tuple[Array, Array, Array, Array]:

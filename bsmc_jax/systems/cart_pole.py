@@ -16,6 +16,7 @@ import numpy as np
 from jax import Array
 from jax.typing import ArrayLike
 
+from .. import fastmath as fm
 from .base import NO_DISTURBANCE, Disturbance, Output, ParamError, System, TanProduct
 
 _TWO_PI = 2.0 * math.pi
@@ -51,7 +52,7 @@ class CartPoleParams:
 
 def rho(params: CartPoleParams, theta: ArrayLike) -> Array:
     """``ρ(θ) = 4/3 (M+m) − m cos²θ`` (paper eq. 27); positive for every θ."""
-    c = jnp.cos(theta)
+    c = fm.cos(theta)
     return 4.0 / 3.0 * params.total_mass - params.m * c * c
 
 
@@ -87,7 +88,7 @@ def cart_pole_dynamics(
     x = jnp.asarray(x)
     _, p_dot, theta, theta_dot = x[0], x[1], x[2], x[3]
     M, m, l, g = params.M, params.m, params.l, params.g
-    s, c = jnp.sin(theta), jnp.cos(theta)
+    s, c = fm.sin(theta), fm.cos(theta)
     inv_r = 1.0 / (4.0 / 3.0 * (M + m) - m * c * c)  # 1/ρ(θ), one division shared
     inv_l = 1.0 / l
     Q_p = force - params.b_c * p_dot
@@ -107,7 +108,7 @@ def total_energy(params: CartPoleParams, x: ArrayLike) -> Array:
     x = jnp.asarray(x)
     p_dot, theta, theta_dot = x[1], x[2], x[3]
     M, m, l, g = params.M, params.m, params.l, params.g
-    c = jnp.cos(theta)
+    c = fm.cos(theta)
     kinetic = (
         0.5 * (M + m) * p_dot**2
         + m * l * c * p_dot * theta_dot
@@ -197,8 +198,8 @@ class CartPole(TanProduct, System):
         x = jnp.asarray(x)
         p, p_dot, theta, theta_dot = x[0], x[1], x[2], x[3]
         l = self.params.l
-        s, c = jnp.sin(theta), jnp.cos(theta)
-        y1 = p + 4.0 * l / 3.0 * jnp.log((1.0 + s) / c)
+        s, c = fm.sin(theta), fm.cos(theta)
+        y1 = p + 4.0 * l / 3.0 * fm.log((1.0 + s) / c)
         y2 = p_dot + 4.0 * l * theta_dot / (3.0 * c)
         return jnp.stack([y1, y2, theta, theta_dot])
 
@@ -206,21 +207,21 @@ class CartPole(TanProduct, System):
         xi = jnp.asarray(xi)
         y1, y2, theta, theta_dot = xi[0], xi[1], xi[2], xi[3]
         l = self.params.l
-        s, c = jnp.sin(theta), jnp.cos(theta)
-        p = y1 - 4.0 * l / 3.0 * jnp.log((1.0 + s) / c)
+        s, c = fm.sin(theta), fm.cos(theta)
+        p = y1 - 4.0 * l / 3.0 * fm.log((1.0 + s) / c)
         p_dot = y2 - 4.0 * l * theta_dot / (3.0 * c)
         return jnp.stack([p, p_dot, theta, theta_dot])
 
     def Gamma1(self, theta1: Array, theta2: Array) -> Array:
-        return self.params.g + 4.0 * self.params.l * theta2**2 / (3.0 * jnp.cos(theta1))
+        return self.params.g + 4.0 * self.params.l * theta2**2 / (3.0 * fm.cos(theta1))
 
     def Gamma2(self, theta1: Array) -> Array:
         P = self.params
-        return P.total_mass * P.g * jnp.sin(theta1) / (P.l * rho(P, theta1))
+        return P.total_mass * P.g * fm.sin(theta1) / (P.l * rho(P, theta1))
 
     def Upsilon2(self, theta1: Array) -> Array:
         P = self.params
-        return -jnp.cos(theta1) / (P.l * rho(P, theta1))
+        return -fm.cos(theta1) / (P.l * rho(P, theta1))
 
     def F2(self, xi) -> Array:
         return self.Gamma2(xi[2])
@@ -230,7 +231,7 @@ class CartPole(TanProduct, System):
 
     def input_from_U(self, xi, U: Array) -> Array:
         P = self.params
-        return U - P.m * P.l * xi[3] ** 2 * jnp.sin(xi[2])
+        return U - P.m * P.l * xi[3] ** 2 * fm.sin(xi[2])
 
     def in_domain(self, x: Array) -> Array:
         return jnp.all(jnp.isfinite(x)) & (jnp.abs(x[2]) < 0.5 * jnp.pi)

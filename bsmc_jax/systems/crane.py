@@ -20,6 +20,7 @@ import jax.numpy as jnp
 from jax import Array
 from jax.typing import ArrayLike
 
+from .. import fastmath as fm
 from .base import NO_DISTURBANCE, Disturbance, Output, ParamError, System, TanProduct
 
 
@@ -71,7 +72,7 @@ def crane_dynamics(
     x = jnp.asarray(x)
     p_dot, phi, phi_dot = x[1], x[2], x[3]
     M, m, l, g = params.M, params.m, params.l, params.g
-    s, c = jnp.sin(phi), jnp.cos(phi)
+    s, c = fm.sin(phi), fm.cos(phi)
     inv_r = 1.0 / (M + m * s * s)
     U = force - params.b_c * p_dot + m * l * phi_dot**2 * s
     R = -g * s - params.b_p * phi_dot / (m * l)
@@ -85,7 +86,7 @@ def crane_energy(params: CraneParams, x: ArrayLike) -> Array:
     x = jnp.asarray(x)
     p_dot, phi, phi_dot = x[1], x[2], x[3]
     M, m, l, g = params.M, params.m, params.l, params.g
-    c = jnp.cos(phi)
+    c = fm.cos(phi)
     return (
         0.5 * (M + m) * p_dot**2
         + m * l * c * p_dot * phi_dot
@@ -178,30 +179,30 @@ class Crane(TanProduct, System):
         x = jnp.asarray(x)
         p, p_dot, phi, phi_dot = x[0], x[1], x[2], x[3]
         l = self.params.l
-        s, c = jnp.sin(phi), jnp.cos(phi)
-        return jnp.stack([p + l * jnp.log((1.0 + s) / c), p_dot + l * phi_dot / c, phi, phi_dot])
+        s, c = fm.sin(phi), fm.cos(phi)
+        return jnp.stack([p + l * fm.log((1.0 + s) / c), p_dot + l * phi_dot / c, phi, phi_dot])
 
     def from_regular(self, xi: ArrayLike) -> Array:
         xi = jnp.asarray(xi)
         y1, y2, phi, phi_dot = xi[0], xi[1], xi[2], xi[3]
         l = self.params.l
-        s, c = jnp.sin(phi), jnp.cos(phi)
-        return jnp.stack([y1 - l * jnp.log((1.0 + s) / c), y2 - l * phi_dot / c, phi, phi_dot])
+        s, c = fm.sin(phi), fm.cos(phi)
+        return jnp.stack([y1 - l * fm.log((1.0 + s) / c), y2 - l * phi_dot / c, phi, phi_dot])
 
     def Gamma1(self, phi: Array, phi_dot: Array) -> Array:
-        return -self.params.g + self.params.l * phi_dot**2 / jnp.cos(phi)
+        return -self.params.g + self.params.l * phi_dot**2 / fm.cos(phi)
 
     def _rho(self, phi: Array) -> Array:
-        s = jnp.sin(phi)
+        s = fm.sin(phi)
         return self.params.M + self.params.m * s * s
 
     def F2(self, xi) -> Array:
         P = self.params
-        return -(P.M + P.m) * P.g * jnp.sin(xi[2]) / (P.l * self._rho(xi[2]))
+        return -(P.M + P.m) * P.g * fm.sin(xi[2]) / (P.l * self._rho(xi[2]))
 
     def G2(self, xi) -> Array:
-        return -jnp.cos(xi[2]) / (self.params.l * self._rho(xi[2]))
+        return -fm.cos(xi[2]) / (self.params.l * self._rho(xi[2]))
 
     def input_from_U(self, xi, U: Array) -> Array:
         P = self.params
-        return U - P.m * P.l * xi[3] ** 2 * jnp.sin(xi[2])
+        return U - P.m * P.l * xi[3] ** 2 * fm.sin(xi[2])

@@ -22,6 +22,7 @@ import jax.numpy as jnp
 from jax import Array
 from jax.typing import ArrayLike
 
+from .. import fastmath as fm
 from .base import NO_DISTURBANCE, Disturbance, Output, ParamError, System
 
 #: Largest ``|sin z1*|`` the saturated virtual control asks for.
@@ -72,7 +73,7 @@ def tora_dynamics(
     x = jnp.asarray(x)
     pos, vel, theta, theta_dot = x[0], x[1], x[2], x[3]
     P = params
-    s, c = jnp.sin(theta), jnp.cos(theta)
+    s, c = fm.sin(theta), fm.cos(theta)
     me = P.m * P.e
     J = P.I + me * P.e
     Mt = P.M + P.m
@@ -91,7 +92,7 @@ def tora_energy(params: ToraParams, x: ArrayLike) -> Array:
     P = params
     return (
         0.5 * (P.M + P.m) * vel**2
-        + P.m * P.e * jnp.cos(theta) * vel * theta_dot
+        + P.m * P.e * fm.cos(theta) * vel * theta_dot
         + 0.5 * (P.I + P.m * P.e**2) * theta_dot**2
         + 0.5 * P.k * pos**2
     )
@@ -200,30 +201,30 @@ class Tora(System):
     def to_regular(self, x: ArrayLike) -> Array:
         x = jnp.asarray(x)
         mu = self.mu
-        return jnp.stack([x[0] + mu * jnp.sin(x[2]), x[1] + mu * x[3] * jnp.cos(x[2]), x[2], x[3]])
+        return jnp.stack([x[0] + mu * fm.sin(x[2]), x[1] + mu * x[3] * fm.cos(x[2]), x[2], x[3]])
 
     def from_regular(self, xi: ArrayLike) -> Array:
         xi = jnp.asarray(xi)
         mu = self.mu
         return jnp.stack(
-            [xi[0] - mu * jnp.sin(xi[2]), xi[1] - mu * xi[3] * jnp.cos(xi[2]), xi[2], xi[3]]
+            [xi[0] - mu * fm.sin(xi[2]), xi[1] - mu * xi[3] * fm.cos(xi[2]), xi[2], xi[3]]
         )
 
     def y2_drift(self, xi) -> Array:
-        return -self.a * xi[0] + self.b * jnp.sin(xi[2])
+        return -self.a * xi[0] + self.b * fm.sin(xi[2])
 
     def virtual_control(self, xi, v: Array, z2_hat: Array) -> Array:
         w = (v + self.a * xi[0]) / self.b
-        return jnp.arcsin(SIN_MAX * jnp.tanh(w / SIN_MAX))
+        return fm.arcsin(SIN_MAX * jnp.tanh(w / SIN_MAX))
 
     def _parts(self, xi):
         P = self.params
         me = P.m * P.e
-        c = jnp.cos(xi[2])
+        c = fm.cos(xi[2])
         Mt = P.M + P.m
         D = Mt * (P.I + me * P.e) - (me * c) ** 2
-        pos = xi[0] - self.mu * jnp.sin(xi[2])
-        F = me * xi[3] ** 2 * jnp.sin(xi[2]) - P.k * pos
+        pos = xi[0] - self.mu * fm.sin(xi[2])
+        F = me * xi[3] ** 2 * fm.sin(xi[2]) - P.k * pos
         return me, c, Mt, D, F
 
     def F2(self, xi) -> Array:

@@ -1,0 +1,239 @@
+"""Vectorised ``sin``, ``cos``, ``tan``, ``arctan``, ``arcsin`` and ``log`` for plants and laws.
+
+On the CPU, XLA evaluates ``sin``, ``cos``, ``tan``, ``atan`` and ``log`` of float64 arrays
+with one scalar library call per element (4–11 ns each), while additions, multiplications,
+divisions, ``sqrt``, ``tanh`` and ``exp`` run vectorised. The functions here are written in
+those vectorised operations only: an argument reduction and a polynomial, accurate to a few
+units in the last place (bounds below, checked against NumPy by ``tests/test_fastmath.py``).
+
+Each one carries a ``jax.custom_jvp`` rule written with the functions of this module, so every
+derivative the law takes by automatic differentiation, of any order, is the derivative of the
+exact function (``d sin = cos``), not of the polynomial. float32 inputs get shorter
+polynomials; other dtypes fall back to ``jax.numpy``.
+
+Error bounds (relative, against NumPy's float64 functions; float32 against NumPy in float64):
+
+============  =====================================  ==============  ==============
+function      domain                                 float64         float32
+============  =====================================  ==============  ==============
+sin, cos      ``|x| ≤ 10⁴`` (absolute error)          ``≤ 4e-16``     ``≤ 2e-7``
+tan           ``|x| ≤ 1.5``                           ``≤ 8e-16``     ``≤ 4e-7``
+arctan        every float                             ``≤ 4e-16``     ``≤ 2e-7``
+arcsin        ``|x| ≤ 0.99``                          ``≤ 8e-16``     ``≤ 4e-7``
+log           ``x > 0`` (absolute error for ``x ≈ 1``)  ``≤ 4e-16``     ``≤ 2e-7``
+============  =====================================  ==============  ==============
+
+Subnormal inputs of ``log`` read as 0 (XLA on the CPU flushes them to zero, as for
+``jnp.log``).
+"""
+
+from __future__ import annotations
+
+import math
+from fractions import Fraction
+
+import jax
+import jax.numpy as jnp
+from jax import Array
+from jax.typing import ArrayLike
+
+# π to 60 digits, for the exact splits of π/2 used in the argument reduction.
+_PI = Fraction("3.14159265358979323846264338327950288419716939937510582097494459")
+
+
+def _truncate(v: Fraction, bits: int) -> Fraction:
+    """``v`` cut to ``bits`` significant bits (so ``k·v`` is exact for small integers ``k``)."""
+    e = math.floor(math.log2(v))
+    scale = Fraction(2) ** (bits - 1 - e)
+    return Fraction(math.floor(v * scale)) / scale
+
+
+def _splits(bits: int) -> tuple[float, float, float]:
+    """π/2 as ``p1 + p2 + p3``: two parts of ``bits`` bits and the rounded remainder."""
+    half_pi = _PI / 2
+    p1 = _truncate(half_pi, bits)
+    p2 = _truncate(half_pi - p1, bits)
+    return float(p1), float(p2), float(half_pi - p1 - p2)
+
+
+def _taylor(first: int, last: int) -> tuple[float, ...]:
+    """Coefficients ``(−1)^k / n!`` for ``n = first, first + 2, ..., last``."""
+    return tuple((-1.0) ** k / math.factorial(n) for k, n in enumerate(range(first, last + 1, 2)))
+
+
+class _Kernel:
+    """Constants of one precision: π/2 splits and the polynomial coefficients."""
+
+    def __init__(self, split_bits: int, sin_last: int, cos_last: int, atan_k: int, log_k: int):
+        self.pio2 = _splits(split_bits)
+        self.sin = tuple(-c for c in _taylor(3, sin_last))  # sin r = r + r·z·(−1/3! + ...)
+        self.cos = _taylor(4, cos_last)  # cos r = 1 − z/2 + z²·(c4 + z c6 + ...)
+        self.atan = tuple((-1.0) ** k / (2 * k + 1) for k in range(1, atan_k + 1))
+        self.log = tuple(1.0 / (2 * k + 1) for k in range(1, log_k + 1))
+
+
+_F64 = _Kernel(split_bits=33, sin_last=17, cos_last=16, atan_k=13, log_k=11)
+_F32 = _Kernel(split_bits=12, sin_last=9, cos_last=10, atan_k=6, log_k=5)
+
+
+def _kernel(x: Array) -> _Kernel | None:
+    if x.dtype == jnp.float64:
+        return _F64
+    if x.dtype == jnp.float32:
+        return _F32
+    return None
+
+
+def _float(x: ArrayLike) -> Array:
+    x = jnp.asarray(x)
+    return x if jnp.issubdtype(x.dtype, jnp.floating) else x.astype(jnp.zeros(()).dtype)
+
+
+def _horner(z: Array, coeffs: tuple[float, ...]) -> Array:
+    acc = jnp.full_like(z, coeffs[-1])
+    for c in reversed(coeffs[:-1]):
+        acc = acc * z + c
+    return acc
+
+
+def _sincos(x: Array, K: _Kernel) -> tuple[Array, Array]:
+    """``(sin x, cos x)`` by reduction to ``r = x − k π/2``, ``|r| ≤ π/4``, and two polynomials."""
+    k = jnp.round(x * (2.0 / math.pi))
+    p1, p2, p3 = K.pio2
+    r = ((x - k * p1) - k * p2) - k * p3
+    z = r * r
+    s = r + r * z * _horner(z, K.sin)
+    c = 1.0 - 0.5 * z + z * z * _horner(z, K.cos)
+    q = jnp.asarray(k, jnp.int32) & 3
+    odd = (q & 1) == 1
+    sin = jnp.where(odd, c, s)
+    cos = jnp.where(odd, s, c)
+    sin = jnp.where((q & 2) == 2, -sin, sin)
+    cos = jnp.where(((q + 1) & 2) == 2, -cos, cos)
+    return sin, cos
+
+
+@jax.custom_jvp
+def sin(x: ArrayLike) -> Array:
+    """``sin x`` (see the module's table for the error bound)."""
+    x = _float(x)
+    K = _kernel(x)
+    return jnp.sin(x) if K is None else _sincos(x, K)[0]
+
+
+@jax.custom_jvp
+def cos(x: ArrayLike) -> Array:
+    """``cos x``."""
+    x = _float(x)
+    K = _kernel(x)
+    return jnp.cos(x) if K is None else _sincos(x, K)[1]
+
+
+@jax.custom_jvp
+def tan(x: ArrayLike) -> Array:
+    """``tan x = sin x / cos x``."""
+    x = _float(x)
+    K = _kernel(x)
+    if K is None:
+        return jnp.tan(x)
+    s, c = _sincos(x, K)
+    return s / c
+
+
+_TAN_PI_12 = 2.0 - math.sqrt(3.0)
+_SQRT3 = math.sqrt(3.0)
+
+
+@jax.custom_jvp
+def arctan(x: ArrayLike) -> Array:
+    """``atan x``: ``atan(1/|x|)`` above 1, a shift by ``π/6`` above ``tan(π/12)``, then the
+    odd series on ``|t| ≤ tan(π/12)``."""
+    x = _float(x)
+    K = _kernel(x)
+    if K is None:
+        return jnp.arctan(x)
+    a = jnp.abs(x)
+    inv = a > 1.0
+    t = jnp.where(inv, 1.0 / jnp.where(inv, a, 1.0), a)
+    mid = t > _TAN_PI_12
+    t = jnp.where(mid, (t * _SQRT3 - 1.0) / (_SQRT3 + t), t)
+    p = t + t * (t * t) * _horner(t * t, K.atan)
+    p = jnp.where(mid, math.pi / 6.0 + p, p)
+    p = jnp.where(inv, math.pi / 2.0 - p, p)
+    return jnp.where(x < 0, -p, p)
+
+
+@jax.custom_jvp
+def arcsin(x: ArrayLike) -> Array:
+    """``asin x = atan(x / √((1 − x)(1 + x)))`` for ``|x| ≤ 1`` (NaN outside)."""
+    x = _float(x)
+    if _kernel(x) is None:
+        return jnp.arcsin(x)
+    return arctan(x / jnp.sqrt((1.0 - x) * (1.0 + x)))
+
+
+def _log_parts(x: Array, K: _Kernel) -> Array:
+    f64 = x.dtype == jnp.float64
+    uint, mant_bits, bias = (jnp.uint64, 52, 1023) if f64 else (jnp.uint32, 23, 127)
+    sint = jnp.int64 if f64 else jnp.int32
+    bits = jax.lax.bitcast_convert_type(x, uint)
+    e = (bits >> mant_bits).astype(sint) - bias
+    mask = (1 << mant_bits) - 1
+    m = jax.lax.bitcast_convert_type((bits & mask) | (bias << mant_bits), x.dtype)  # [1, 2)
+    big = m > math.sqrt(2.0)
+    m = jnp.where(big, 0.5 * m, m)
+    e = jnp.where(big, e + 1, e).astype(x.dtype)
+    s = (m - 1.0) / (m + 1.0)
+    z = s * s
+    log_m = 2.0 * s + 2.0 * s * z * _horner(z, K.log)
+    ln2_hi = float(_truncate(Fraction(math.log(2.0)), 20))  # e·ln2_hi is exact
+    ln2_lo = math.log(2.0) - ln2_hi
+    out = e * ln2_hi + (log_m + e * ln2_lo)
+    out = jnp.where(x == 0, -jnp.inf, out)
+    out = jnp.where(x == jnp.inf, jnp.inf, out)
+    return jnp.where((x < 0) | jnp.isnan(x), jnp.nan, out)
+
+
+@jax.custom_jvp
+def log(x: ArrayLike) -> Array:
+    """``ln x``: ``x = 2^e m`` with ``m ∈ [√½, √2)``, then ``ln m = 2 artanh((m−1)/(m+1))``."""
+    x = _float(x)
+    K = _kernel(x)
+    return jnp.log(x) if K is None else _log_parts(x, K)
+
+
+@sin.defjvp
+def _sin_jvp(primals, tangents):
+    (x,), (t,) = primals, tangents
+    return sin(x), cos(x) * t
+
+
+@cos.defjvp
+def _cos_jvp(primals, tangents):
+    (x,), (t,) = primals, tangents
+    return cos(x), -sin(x) * t
+
+
+@tan.defjvp
+def _tan_jvp(primals, tangents):
+    (x,), (t,) = primals, tangents
+    c = cos(x)
+    return sin(x) / c, t / (c * c)
+
+
+@arctan.defjvp
+def _arctan_jvp(primals, tangents):
+    (x,), (t,) = primals, tangents
+    return arctan(x), t / (1.0 + x * x)
+
+
+@arcsin.defjvp
+def _arcsin_jvp(primals, tangents):
+    (x,), (t,) = primals, tangents
+    return arcsin(x), t / jnp.sqrt((1.0 - x) * (1.0 + x))
+
+
+@log.defjvp
+def _log_jvp(primals, tangents):
+    (x,), (t,) = primals, tangents
+    return log(x), t / x
