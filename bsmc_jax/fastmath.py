@@ -18,8 +18,8 @@ function      domain                                 float64         float32
 ============  =====================================  ==============  ==============
 sin, cos      ``|x| ≤ 10⁴`` (absolute error)          ``≤ 4e-16``     ``≤ 2e-7``
 tan           ``|x| ≤ 1.5``                           ``≤ 8e-16``     ``≤ 4e-7``
-arctan        every float                             ``≤ 4e-16``     ``≤ 2e-7``
-arcsin        ``|x| ≤ 0.99``                          ``≤ 8e-16``     ``≤ 4e-7``
+arctan        every float                             ``≤ 1e-15``     ``≤ 4e-7``
+arcsin        ``|x| ≤ 0.99``                          ``≤ 1.5e-15``   ``≤ 6e-7``
 log           ``x > 0`` (absolute error for ``x ≈ 1``)  ``≤ 4e-16``     ``≤ 2e-7``
 ============  =====================================  ==============  ==============
 
@@ -114,29 +114,30 @@ def _sincos(x: Array, K: _Kernel) -> tuple[Array, Array]:
 
 
 @jax.custom_jvp
-def sin(x: ArrayLike) -> Array:
-    """``sin x`` (see the module's table for the error bound)."""
+def sincos(x: ArrayLike) -> tuple[Array, Array]:
+    """``(sin x, cos x)`` from one argument reduction (see the module's table for the error).
+
+    The one place where ``sin`` and ``cos`` are differentiated: every derivative, of any
+    order, is one more call of this function, so a law that differentiates ``sin θ`` three
+    times stays a small program."""
     x = _float(x)
     K = _kernel(x)
-    return jnp.sin(x) if K is None else _sincos(x, K)[0]
+    return (jnp.sin(x), jnp.cos(x)) if K is None else _sincos(x, K)
 
 
-@jax.custom_jvp
+def sin(x: ArrayLike) -> Array:
+    """``sin x``."""
+    return sincos(x)[0]
+
+
 def cos(x: ArrayLike) -> Array:
     """``cos x``."""
-    x = _float(x)
-    K = _kernel(x)
-    return jnp.cos(x) if K is None else _sincos(x, K)[1]
+    return sincos(x)[1]
 
 
-@jax.custom_jvp
 def tan(x: ArrayLike) -> Array:
     """``tan x = sin x / cos x``."""
-    x = _float(x)
-    K = _kernel(x)
-    if K is None:
-        return jnp.tan(x)
-    s, c = _sincos(x, K)
+    s, c = sincos(x)
     return s / c
 
 
@@ -202,23 +203,11 @@ def log(x: ArrayLike) -> Array:
     return jnp.log(x) if K is None else _log_parts(x, K)
 
 
-@sin.defjvp
-def _sin_jvp(primals, tangents):
+@sincos.defjvp
+def _sincos_jvp(primals, tangents):
     (x,), (t,) = primals, tangents
-    return sin(x), cos(x) * t
-
-
-@cos.defjvp
-def _cos_jvp(primals, tangents):
-    (x,), (t,) = primals, tangents
-    return cos(x), -sin(x) * t
-
-
-@tan.defjvp
-def _tan_jvp(primals, tangents):
-    (x,), (t,) = primals, tangents
-    c = cos(x)
-    return sin(x) / c, t / (c * c)
+    s, c = sincos(x)
+    return (s, c), (c * t, -s * t)
 
 
 @arctan.defjvp

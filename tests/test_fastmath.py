@@ -1,0 +1,112 @@
+"""The vectorised transcendentals against NumPy, over their whole stated domains, and their
+derivatives (to third order) against those of ``jax.numpy``'s functions."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from bsmc_jax import fastmath as fm
+
+RNG = np.random.default_rng(20261214)
+N = 200_000
+
+# (function, NumPy reference, sampler of the domain, bound f64, bound f32, kind of error)
+CASES = {
+    "sin": (fm.sin, np.sin, lambda: RNG.uniform(-1e4, 1e4, N), 4e-16, 2e-7, "abs"),
+    "cos": (fm.cos, np.cos, lambda: RNG.uniform(-1e4, 1e4, N), 4e-16, 2e-7, "abs"),
+    "sin_small": (fm.sin, np.sin, lambda: RNG.uniform(-1.6, 1.6, N), 4e-16, 2e-7, "abs"),
+    "tan": (fm.tan, np.tan, lambda: RNG.uniform(-1.5, 1.5, N), 8e-16, 4e-7, "rel"),
+    "arctan": (
+        fm.arctan,
+        np.arctan,
+        lambda: np.concatenate([np.tan(RNG.uniform(-1.57, 1.57, N)), RNG.uniform(-1e6, 1e6, 999)]),
+        1e-15,
+        4e-7,
+        "rel",
+    ),
+    "arcsin": (fm.arcsin, np.arcsin, lambda: RNG.uniform(-0.99, 0.99, N), 1.5e-15, 6e-7, "rel"),
+    "log": (
+        fm.log,
+        np.log,
+        lambda: np.concatenate([np.exp(RNG.uniform(-80, 80, N)), RNG.uniform(0.5, 2.0, N)]),
+        4e-16,
+        2e-7,
+        "abs_or_rel",
+    ),
+}
+
+
+def _error(got: np.ndarray, want: np.ndarray, kind: str) -> float:
+    if kind == "abs":
+        return float(np.max(np.abs(got - want)))
+    if kind == "rel":
+        keep = want != 0
+        return float(np.max(np.abs(got[keep] - want[keep]) / np.abs(want[keep])))
+    return float(np.max(np.abs(got - want) / np.maximum(np.abs(want), 1.0)))
+
+
+@pytest.mark.parametrize("dtype", ["float64", "float32"])
+@pytest.mark.parametrize("name", list(CASES))
+def test_value_within_the_stated_bound(name, dtype):
+    f, ref, sample, b64, b32, kind = CASES[name]
+    x = sample().astype(dtype)
+    got = np.asarray(jax.jit(f)(jnp.asarray(x))).astype(np.float64)
+    # the reference is NumPy in float64 at the (rounded) float32 argument
+    want = ref(x.astype(np.float64))
+    assert _error(got, want, kind) <= (b64 if dtype == "float64" else b32)
+
+
+@pytest.mark.parametrize("dtype", ["float64", "float32"])
+def test_special_values(dtype):
+    inf = np.inf
+    x = jnp.asarray([0.0, 1.0, -1.0, inf, -inf, np.nan], dtype)
+    at = np.asarray(fm.arctan(x))
+    np.testing.assert_allclose(at[:5], np.arctan(np.asarray(x)[:5]), rtol=3e-7)
+    assert np.isnan(at[5])
+    lg = np.asarray(fm.log(jnp.asarray([0.0, 1.0, inf, -1.0, np.nan], dtype)))
+    assert lg[0] == -inf and lg[1] == 0.0 and lg[2] == inf
+    assert np.isnan(lg[3]) and np.isnan(lg[4])
+    assert np.isnan(np.asarray(fm.sin(jnp.asarray(np.nan, dtype))))
+    assert np.isnan(np.asarray(fm.arcsin(jnp.asarray(1.5, dtype))))
+
+
+PAIRS = [
+    (fm.sin, jnp.sin, (-3.0, 3.0)),
+    (fm.cos, jnp.cos, (-3.0, 3.0)),
+    (fm.tan, jnp.tan, (-1.4, 1.4)),
+    (fm.arctan, jnp.arctan, (-5.0, 5.0)),
+    (fm.arcsin, jnp.arcsin, (-0.9, 0.9)),
+    (fm.log, jnp.log, (0.1, 10.0)),
+]
+
+
+@pytest.mark.parametrize("fast,exact,dom", PAIRS, ids=[p[1].__name__ for p in PAIRS])
+def test_derivatives_are_the_exact_functions_derivatives(fast, exact, dom):
+    """First to third derivatives, forward and reverse mode, equal those of jax.numpy's
+    functions: the custom rules differentiate the function, not its polynomial."""
+    x = jnp.asarray(np.random.default_rng(1).uniform(*dom, 64))
+    for order in (1, 2, 3):
+        df, de = fast, exact
+        for _ in range(order):
+            df, de = jax.grad(df), jax.grad(de)
+        got, want = jax.vmap(df)(x), jax.vmap(de)(x)
+        np.testing.assert_allclose(got, want, rtol=1e-12 * 10**order, atol=1e-13 * 10**order)
+    jvp = jax.jvp(jax.vmap(fast), (x,), (jnp.ones_like(x),))[1]
+    np.testing.assert_allclose(jvp, jax.vmap(jax.grad(exact))(x), rtol=1e-13, atol=1e-14)
+
+
+def test_float64_kernels_use_no_library_calls():
+    """The point of the module: in float64 the compiled program has no sine/cosine/tan/atan2/
+    log instruction (XLA's scalar library calls on the CPU)."""
+    x = jnp.linspace(0.1, 1.0, 16)
+
+    def all_six(x):
+        return fm.sin(x) + fm.cos(x) + fm.tan(x) + fm.arctan(x) + fm.arcsin(x / 2) + fm.log(x)
+
+    hlo = jax.jit(all_six).lower(x).compile().as_text()
+    for op in (" sine(", " cosine(", " tan(", " atan2(", " log(", " log-plus-one("):
+        assert op not in hlo, op
+    # and the teeth of that check: jax.numpy's versions do show them
+    plain = jax.jit(lambda x: jnp.sin(x) + jnp.log(x)).lower(x).compile().as_text()
+    assert " sine(" in plain and " log(" in plain
