@@ -55,7 +55,7 @@ def main() -> None:
         jax.random.key(0), args.B, ScenarioRanges(system), dtype=args.dtype
     )
     scen = jax.tree.map(jnp.asarray, scen)
-    kw = {}
+    kw = {} if args.law == "auto" else {"law": "ad"}
     ctrl = jax.tree.map(lambda v: jnp.asarray(v, dtype), BSMC.for_system(system, **kw))
     plant = jax.tree.map(lambda v: jnp.asarray(v, dtype), system)
     limits = Limits(u_max=jnp.asarray(1e6, dtype))

@@ -11,12 +11,14 @@ import jax.numpy as jnp
 from jax import Array
 from jax.typing import ArrayLike
 
-from ..systems import CartPole, System
+from ..systems import SYSTEMS, CartPole, System
 from ..systems.base import unstack as _unstack
 from .gains import Gains
+from .generated_laws import LAWS as GENERATED
 
 SWITCHING_KINDS = ("tanh", "sat", "hard")
 VARIANTS = ("paper", "exact")
+LAWS = ("auto", "ad")
 
 #: Smallest |coefficient of U in ṡ4| used in the division; keeps u finite at a singular point.
 _COEFF_FLOOR = 1e-9
@@ -76,6 +78,11 @@ class BSMC:
         switching: ``"tanh"``, ``"sat"`` or ``"hard"``.
         reference: ``yd(t)`` for ``y1`` (``None``: regulation, ``yd ≡ 0``); its derivatives
             come from automatic differentiation.
+        law: ``"auto"`` evaluates the generated closed form of the law
+            (``generated_laws.py``) where one exists — a registered system, regulation,
+            ``tanh`` switching — and the automatic-differentiation law otherwise; ``"ad"``
+            always uses the automatic-differentiation law (the reference). Both give the
+            same ``u`` to rounding (tested to 1e-10 relative, value and gradient).
 
     Example:
         >>> ctrl = BSMC()                    # Table 1 gains, the paper's cart-pendulum
@@ -91,6 +98,7 @@ class BSMC:
     reference: Callable[[Array], Array] | None = dataclasses.field(
         default=None, metadata={"static": True}
     )
+    law: str = dataclasses.field(default="auto", metadata={"static": True})
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
@@ -99,6 +107,8 @@ class BSMC:
             raise ValueError(
                 f"unknown switching kind {self.switching!r}; expected one of {SWITCHING_KINDS}"
             )
+        if self.law not in LAWS:
+            raise ValueError(f"unknown law {self.law!r}; expected one of {LAWS}")
 
     def __call__(self, x: ArrayLike, t: ArrayLike) -> ControlOutput:
         return bsmc_control(self, x, t)
@@ -156,6 +166,10 @@ def bsmc_control(ctrl: BSMC, x: ArrayLike, t: ArrayLike) -> ControlOutput:
     ok = system.in_domain(x)
     x = jnp.where(ok, x, jnp.zeros_like(x))
     xi = _unstack(system.to_regular(x))
+    closed_form = generated_law(ctrl)
+    if closed_form is not None:
+        s1, s2, s3, s4, a, coeff = closed_form(system.params, eta, gamma, eps, xi)
+        return _finish(ctrl, system, xi, ok, eta, gamma, eps, (s1, s2, s3, s4), a, coeff)
 
     def sgn(s: Array) -> Array:
         return switching(ctrl.switching, s, eps)
@@ -197,10 +211,28 @@ def bsmc_control(ctrl: BSMC, x: ArrayLike, t: ArrayLike) -> ControlOutput:
     # d/dt s4 = F̃2 + G̃2 U − (dθ2*/dt along the drift) − (∂θ2*/∂z2) G̃2 U = a + coeff·U.
     a = system.F2(xi) - dtheta2s_drift
     coeff = system.G2(xi) - dtheta2s_dU
+    return _finish(ctrl, system, xi, ok, eta, gamma, eps, (s1, s2, s3, s4), a, coeff)
+
+
+def generated_law(ctrl: BSMC) -> Callable | None:
+    """The closed form of ``ctrl``'s law from ``generated_laws.py``, or ``None`` where there is
+    none (or ``ctrl.law == "ad"``): generated for each registered system and variant, for
+    regulation with ``tanh`` switching."""
+    if ctrl.law == "ad" or ctrl.switching != "tanh" or ctrl.reference is not None:
+        return None
+    system = ctrl.system
+    if SYSTEMS.get(system.name) is not type(system):  # a subclass may change the model
+        return None
+    return GENERATED.get((system.name, ctrl.variant))
+
+
+def _finish(ctrl, system, xi, ok, eta, gamma, eps, s, a, coeff) -> ControlOutput:
+    """Solve ``ṡ4 = a + coeff·U = −s3 − η4 s4 − γ4 sgn(s4)`` for ``U`` and map it to ``u``."""
+    s1, s2, s3, s4 = s
     coeff_safe = jnp.where(
         jnp.abs(coeff) < _COEFF_FLOOR, jnp.where(coeff < 0, -_COEFF_FLOOR, _COEFF_FLOOR), coeff
     )
-    target = -s3 - eta[3] * s4 - gamma[3] * sgn(s4)
+    target = -s3 - eta[3] * s4 - gamma[3] * switching(ctrl.switching, s4, eps)
     U = (target - a) / coeff_safe
     u = system.input_from_U(xi, U)
     return ControlOutput(
