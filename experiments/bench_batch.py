@@ -42,28 +42,42 @@ def _timed(f, repeats: int) -> float:
 
 
 def run_config(B: int, T: float, dt: float, mode: str, dtype: str, repeats: int) -> dict:
+    from bsmc_jax.cli.common import configure_host_devices
+
+    configure_host_devices()  # before JAX starts its backend, as the CLI does
     import jax
+    import numpy as np
 
     if dtype == "float64":
         jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
     from bsmc_jax import BSMC, CartPole, Limits, num_steps, sample_scenarios, scenario_features
-    from bsmc_jax.sim.batch import _run_chunk
+    from bsmc_jax.sim.batch import CHUNK_PER_DEVICE, _put, _run_chunk, _take, _to_host
 
     n = num_steps(T, dt)
-    scen = sample_scenarios(jax.random.key(0), B, dtype=dtype)
+    scen = jax.tree.map(np.asarray, sample_scenarios(jax.random.key(0), B, dtype=dtype))
     ctrl = jax.tree.map(lambda v: jnp.asarray(v, dtype), BSMC())
     plant = jax.tree.map(lambda v: jnp.asarray(v, dtype), CartPole())
     limits = Limits()
     bands = None
     kw = dict(n=n, dt=dt, mode=mode, features=scenario_features(scen))
+    # What simulate_batch does: chunks of CHUNK_PER_DEVICE scenarios per device, each sharded
+    # over every host device (one per core), the last one padded; results fetched per chunk.
+    devices = jax.devices()
+    sharding = NamedSharding(Mesh(np.array(devices), ("batch",)), PartitionSpec("batch"))
+    chunk = min(CHUNK_PER_DEVICE * len(devices), B)
+    chunk = len(devices) * -(-chunk // len(devices))
+    chunks = [np.minimum(np.arange(s, s + chunk), B - 1) for s in range(0, B, chunk)]
     t0 = time.perf_counter()
-    compiled = _run_chunk.lower(ctrl, scen, plant, limits, bands, **kw).compile()
+    first = _put(_take(scen, chunks[0]), sharding)
+    compiled = _run_chunk.lower(ctrl, first, plant, limits, bands, **kw).compile()
     compile_s = time.perf_counter() - t0
 
     def run():
-        jax.block_until_ready(compiled(ctrl, scen, plant, limits, bands))
+        for idx in chunks:
+            _to_host(compiled(ctrl, _put(_take(scen, idx), sharding), plant, limits, bands))
 
     run_s = _timed(run, repeats)
     return {
@@ -76,6 +90,8 @@ def run_config(B: int, T: float, dt: float, mode: str, dtype: str, repeats: int)
         "run_s": run_s,
         "scenario_steps_per_s": B * n / run_s,
         "peak_rss_MiB": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "devices": len(devices),
+        "chunk": chunk,
     }
 
 

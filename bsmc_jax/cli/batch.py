@@ -37,8 +37,9 @@ def add_parser(sub: Any, system_cls: Any) -> None:
     bat.add_argument(
         "--chunk",
         type=common.positive_int("--chunk"),
-        default=1024,
-        help="scenarios per call, rounded up to a multiple of the device count (1024)",
+        default=None,
+        help="scenarios per call, rounded up to a multiple of the device count (default: "
+        "1024 per device)",
     )
     d = bat.add_argument_group(
         "processes (one batch over several processes or hosts, with jax.distributed; process 0 "
@@ -305,7 +306,7 @@ def run(args: argparse.Namespace, system_cls: Any) -> int:
     from ..io.files import atomic_write_bytes
 
     lead = jax.process_index() == 0  # only process 0 writes and reports
-    from ..sim.batch import batch_result_from_chunks, simulate_batch, summarize
+    from ..sim.batch import CHUNK_PER_DEVICE, batch_result_from_chunks, simulate_batch, summarize
     from ..sim.loop import num_steps
     from ..sim.sampler import sample_scenarios
 
@@ -352,7 +353,7 @@ def run(args: argparse.Namespace, system_cls: Any) -> int:
         "dt": args.dt,
         "mode": args.mode,
         "dtype": args.dtype,
-        "chunk": args.chunk,
+        "chunk": args.chunk or CHUNK_PER_DEVICE * jax.device_count(),
         "gains": args.gains,
         "bounds": common.bounds_of(args, S),
         "ranges": ranges.to_json(),
