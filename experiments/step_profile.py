@@ -51,9 +51,7 @@ def main() -> None:
     system = get_system(args.system)
     n = num_steps(args.T, args.dt)
     dt = args.dt
-    scen = sample_scenarios(
-        jax.random.key(0), args.B, ScenarioRanges(system), dtype=args.dtype
-    )
+    scen = sample_scenarios(jax.random.key(0), args.B, ScenarioRanges(system), dtype=args.dtype)
     scen = jax.tree.map(jnp.asarray, scen)
     kw = {} if args.law == "auto" else {"law": "ad"}
     ctrl = jax.tree.map(lambda v: jnp.asarray(v, dtype), BSMC.for_system(system, **kw))

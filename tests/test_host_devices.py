@@ -12,7 +12,7 @@ import textwrap
 import pytest
 
 from bsmc_jax.cli import main
-from bsmc_jax.cli.common import BadInput, configure_host_devices
+from bsmc_jax.cli.common import BadInput, configure_cpu_vector_width, configure_host_devices
 
 FLAG = "--xla_force_host_platform_device_count"
 
@@ -36,6 +36,22 @@ def test_count_follows_the_cores_unless_set(monkeypatch):
         monkeypatch.setenv("BSMC_HOST_DEVICES", bad)
         with pytest.raises(BadInput, match="BSMC_HOST_DEVICES must be a positive integer"):
             configure_host_devices()
+
+
+def test_vector_width_512_only_on_avx512_and_only_if_unset(monkeypatch, tmp_path):
+    with_avx512 = tmp_path / "a"
+    with_avx512.write_text("flags\t\t: fpu sse2 avx2 avx512f avx512dq\n")
+    without = tmp_path / "b"
+    without.write_text("flags\t\t: fpu sse2 avx2 avx512_fake\n")
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_foo")
+    assert configure_cpu_vector_width(str(without)) is None
+    assert configure_cpu_vector_width(str(tmp_path / "missing")) is None
+    assert os.environ["XLA_FLAGS"] == "--xla_cpu_foo"
+    assert configure_cpu_vector_width(str(with_avx512)) == 512
+    assert os.environ["XLA_FLAGS"] == "--xla_cpu_foo --xla_cpu_prefer_vector_width=512"
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_prefer_vector_width=256")
+    assert configure_cpu_vector_width(str(with_avx512)) is None
+    assert os.environ["XLA_FLAGS"] == "--xla_cpu_prefer_vector_width=256"
 
 
 def test_bad_device_count_is_one_line_status_2(monkeypatch, capsys):

@@ -17,6 +17,7 @@ EXIT_BAD_INPUT = 2
 CACHE_ENV = "BSMC_CACHE_DIR"
 HOST_DEVICES_ENV = "BSMC_HOST_DEVICES"
 _HOST_FLAG = "--xla_force_host_platform_device_count"
+_VECTOR_FLAG = "--xla_cpu_prefer_vector_width"
 PLOT_FORMATS = (".png", ".pdf", ".svg")
 
 
@@ -190,6 +191,28 @@ def enable_compilation_cache() -> None:
     jax.config.update("jax_compilation_cache_dir", cache)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+def configure_cpu_vector_width(cpuinfo: str = "/proc/cpuinfo") -> int | None:
+    """Let XLA's CPU code use 512-bit vectors where the CPU has AVX-512, before JAX starts.
+
+    XLA prefers 256-bit vectors by default. On the development machine (AMD EPYC with
+    AVX-512) 512 made a batch 1.27× faster in float64 and 1.14× in float32 (medians of three
+    alternating processes each, B = 4 096, T = 4 s). A width already set in ``$XLA_FLAGS``
+    is left alone (``--xla_cpu_prefer_vector_width=256`` turns this off). Returns the width
+    set, or ``None``.
+    """
+    flags = os.environ.get("XLA_FLAGS", "")
+    if _VECTOR_FLAG in flags:
+        return None
+    try:
+        text = Path(cpuinfo).read_text(encoding="utf-8", errors="replace")
+    except OSError:
+        return None
+    if re.search(r"\bavx512f\b", text) is None:
+        return None
+    os.environ["XLA_FLAGS"] = f"{flags} {_VECTOR_FLAG}=512".strip()
+    return 512
 
 
 def configure_host_devices() -> int | None:

@@ -14,7 +14,13 @@ import sys
 from typing import Any
 
 from . import batch, reproduce, simulate
-from .common import EXIT_BAD_INPUT, BadInput, Parser, configure_host_devices
+from .common import (
+    EXIT_BAD_INPUT,
+    BadInput,
+    Parser,
+    configure_cpu_vector_width,
+    configure_host_devices,
+)
 
 #: Entry-point group of command plug-ins: objects with ``name``, ``add_parser(sub,
 #: system_cls)`` and ``run(args, system_cls)``.
@@ -72,6 +78,7 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     try:
         configure_host_devices()
+        configure_cpu_vector_width()
         system_cls = _system_from_argv(argv)
         plugins = _plugins()
         parser = build_parser(system_cls, plugins)
