@@ -45,7 +45,7 @@ def main() -> None:
 
     from bsmc_jax import BSMC, Limits, ScenarioRanges, get_system, num_steps, sample_scenarios
     from bsmc_jax.sim.batch import _run_chunk
-    from bsmc_jax.sim.loop import closed_loop, scenario_features, rk4_step
+    from bsmc_jax.sim.loop import closed_loop, rk4_step, scenario_features
 
     dtype = jnp.dtype(args.dtype)
     system = get_system(args.system)

@@ -31,7 +31,6 @@ from .loop import (
 )
 from .scenario import Scenario
 
-
 #: Scenarios per device in one compiled call when ``simulate_batch`` is not told otherwise.
 CHUNK_PER_DEVICE = 1024
 
