@@ -2,7 +2,10 @@
 
 For each batch size B, mode (sampled, continuous) and precision (float32, float64) it prints
 the compile time, the run time (median of --repeats), scenario-steps/s and the peak resident
-memory of a fresh process running ``simulate_batch`` (streaming metrics, O(batch) memory).
+memory of a fresh process doing what ``simulate_batch`` does (streaming metrics, O(batch)
+memory): chunks of 1 024 scenarios per device, each sharded over one CPU device per core,
+with the CLI's XLA settings (host devices, 512-bit vectors on AVX-512). The comparisons
+below run ours and theirs alike on one device (one core), with XLA's default flags.
 In the same run it times the same closed loop (same law function, same RK4, same scenarios)
 as (a) a Python loop over scenarios calling the jitted single-scenario simulator, (b) SciPy
 ``solve_ivp`` per scenario (RK45 and LSODA, rtol = 1e-6) with the law as a jitted
@@ -244,6 +247,7 @@ def main() -> None:
     ap.add_argument("--baseline-B", type=int, default=1000, help="batch for the comparisons")
     ap.add_argument("--json", help="also write all figures to this JSON file")
     ap.add_argument("--only-baselines", action="store_true", help="skip the B × mode × dtype table")
+    ap.add_argument("--no-baselines", action="store_true", help="skip the comparisons")
     ap.add_argument("--modes", nargs="+", default=["sampled", "continuous"])
     ap.add_argument("--dtypes", nargs="+", default=["float32", "float64"])
     ap.add_argument("--baseline-T", type=float, help="horizon of the comparisons (default --T)")
@@ -298,6 +302,11 @@ def main() -> None:
                     f"{r['scenario_steps_per_s']:>14.3g}{r['peak_rss_MiB']:>10.0f}",
                     flush=True,
                 )
+    if args.no_baselines:
+        if args.json:
+            with open(args.json, "w") as f:
+                json.dump({"configs": rows}, f, indent=2)
+        return
     base = sub(
         dict(
             kind="baselines",

@@ -36,6 +36,9 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=5)
     args = ap.parse_args()
     os.environ.setdefault("BSMC_HOST_DEVICES", "1")
+    from bsmc_jax.cli.common import configure_cpu_vector_width
+
+    configure_cpu_vector_width()  # as the CLI does
 
     import jax
 
@@ -92,9 +95,6 @@ def main() -> None:
         def body(carry, i):
             return step(carry, i)[0], None
 
-        def run(x0, _):
-            return init, None
-
         return body, init
 
     def loop_fn(sc):
@@ -126,16 +126,14 @@ def main() -> None:
     print(
         f"\nmachine: {platform.node()} ({platform.machine()}, {os.cpu_count()} cores), "
         f"JAX {jax.__version__}, {jax.devices()[0].platform}, one device, {args.dtype}, "
-        f"{system.name}, B = {args.B}, T = {args.T} s, dt = {dt} s, law {args.law}"
+        f"{system.name}, B = {args.B}, T = {args.T} s, dt = {dt} s, law {args.law}, "
+        f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}"
     )
-    print(f"{'part':<30}{'ns/scenario-step':>18}{'part alone':>12}{'flops/step':>12}")
+    print(f"{'part':<30}{'ns/scenario-step':>18}{'part alone':>12}")
     prev = 0.0
     for name, c in compiled.items():
         ns = 1e9 * statistics.median(times[name]) / (args.B * n)
-        ca = c.cost_analysis()
-        ca = ca[0] if isinstance(ca, list | tuple) else ca
-        flops = ca.get("flops", float("nan")) / (args.B * n)
-        print(f"{name:<30}{ns:>18.1f}{ns - prev:>12.1f}{flops:>12.0f}")
+        print(f"{name:<30}{ns:>18.1f}{ns - prev:>12.1f}")
         prev = ns
 
 

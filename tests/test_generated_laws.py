@@ -1,6 +1,8 @@
 """The generated closed-form laws: the committed file is the generator's output, and each law
 equals the automatic-differentiation law (the reference) in value and in gradient."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -19,15 +21,18 @@ def test_committed_file_is_the_generators_output():
     )
 
 
-def _states(system, n: int, rng) -> np.ndarray:
+@functools.cache
+def _states(name: str) -> np.ndarray:
     """Random states inside 60 % of the law's domain (capped at ±1), and states along the
     system's default closed-loop trajectory."""
+    system = get_system(name)
+    rng = np.random.default_rng(7)
     lo = np.array([max(a, -1.0) for a, _ in system.domain])
     hi = np.array([min(b, 1.0) for _, b in system.domain])
-    random = rng.uniform(0.6 * lo, 0.6 * hi, (n, 4))
+    random = rng.uniform(0.6 * lo, 0.6 * hi, (400, 4))
     ctrl = BSMC.for_system(system, law="ad")
     traj = simulate(ctrl, Scenario.default_for(system), T=10.0, dt=1e-3)
-    along = np.asarray(traj.x)[:: max(1, traj.x.shape[0] // n)]
+    along = np.asarray(traj.x)[::25]
     return np.concatenate([random, along])
 
 
@@ -36,33 +41,17 @@ def _rel(a, b, floor):
 
 
 @pytest.mark.parametrize("name,variant", CASES)
-def test_generated_law_equals_the_ad_law(name, variant):
+def test_generated_law_equals_the_ad_law_in_value_and_gradient(name, variant):
+    """``u``, ``s``, the ``U`` coefficient and ``∂u/∂(η, γ, ε, x)`` of the closed form equal
+    those of the AD law, over random and trajectory states."""
     system = get_system(name)
-    fast = BSMC.for_system(system, variant=variant)
-    ref = BSMC.for_system(system, variant=variant, law="ad")
-    assert generated_law(fast) is not None and generated_law(ref) is None
-    X = jnp.asarray(_states(system, 1000, np.random.default_rng(7)))
-
-    def outs(c):
-        o = jax.jit(jax.vmap(lambda x: c(x, 0.0)))(X)
-        return o.u, o.s, o.coeff
-
-    (uf, sf, cf), (ur, sr, cr) = outs(fast), outs(ref)
-    scale = np.median(np.abs(np.asarray(ur)))
-    assert _rel(uf, ur, 1e-3 * scale) <= 1e-10
-    assert _rel(sf, sr, 1e-6) <= 1e-10
-    assert _rel(cf, cr, 1e-6) <= 1e-10
-
-
-@pytest.mark.parametrize("name,variant", CASES)
-def test_generated_law_gradient_equals_the_ad_laws(name, variant):
-    """∂u/∂(η, γ, ε, x) of the closed form equals that of the AD law."""
-    system = get_system(name)
-    X = jnp.asarray(_states(system, 100, np.random.default_rng(8)))
+    assert generated_law(BSMC.for_system(system, variant=variant)) is not None
+    assert generated_law(BSMC.for_system(system, variant=variant, law="ad")) is None
+    X = jnp.asarray(_states(name))
     g0 = Gains.for_system(system)
     theta0 = jnp.concatenate([jnp.asarray(g0.eta), jnp.asarray(g0.gamma), jnp.array([0.01])])
 
-    def u_of(law):
+    def evaluate(law):
         def u(theta, x):
             c = BSMC.for_system(
                 system,
@@ -71,13 +60,20 @@ def test_generated_law_gradient_equals_the_ad_laws(name, variant):
                 gains=Gains(eta=theta[:4], gamma=theta[4:8]),
                 epsilon=theta[8],
             )
-            return c(x, 0.0).u
+            out = c(x, 0.0)
+            return out.u, (out.s, out.coeff)
 
-        return jax.jit(jax.vmap(jax.grad(u, argnums=(0, 1)), in_axes=(None, 0)))
+        vg = jax.value_and_grad(u, argnums=(0, 1), has_aux=True)
+        return jax.jit(jax.vmap(vg, in_axes=(None, 0)))(theta0, X)
 
-    (gt_f, gx_f), (gt_r, gx_r) = u_of("auto")(theta0, X), u_of("ad")(theta0, X)
-    # relative to each entry, or for entries far below their column's largest (where the
-    # rounding of larger terms that cancel dominates) to 1e-3 of that largest value
+    ((uf, (sf, cf)), (gt_f, gx_f)) = evaluate("auto")
+    ((ur, (sr, cr)), (gt_r, gx_r)) = evaluate("ad")
+    scale = np.median(np.abs(np.asarray(ur)))
+    assert _rel(uf, ur, 1e-3 * scale) <= 1e-10
+    assert _rel(sf, sr, 1e-6) <= 1e-10
+    assert _rel(cf, cr, 1e-6) <= 1e-10
+    # gradients: relative to each entry, or for entries far below their column's largest
+    # (where the rounding of larger terms that cancel dominates) to 1e-3 of that largest
     floor_t = 1e-3 * np.max(np.abs(np.asarray(gt_r)), axis=0)
     floor_x = 1e-3 * np.max(np.abs(np.asarray(gx_r)), axis=0)
     assert _rel(gt_f, gt_r, floor_t) <= 1e-10
