@@ -131,7 +131,7 @@ def main() -> None:
     )
     print(f"{'part':<30}{'ns/scenario-step':>18}{'part alone':>12}")
     prev = 0.0
-    for name, c in compiled.items():
+    for name in compiled:
         ns = 1e9 * statistics.median(times[name]) / (args.B * n)
         print(f"{name:<30}{ns:>18.1f}{ns - prev:>12.1f}")
         prev = ns
