@@ -54,6 +54,20 @@ def test_vector_width_512_only_on_avx512_and_only_if_unset(monkeypatch, tmp_path
     assert os.environ["XLA_FLAGS"] == "--xla_cpu_prefer_vector_width=256"
 
 
+def test_only_the_batch_command_asks_for_wide_vectors(monkeypatch, tmp_path, capsys):
+    import importlib
+
+    cli_main = importlib.import_module("bsmc_jax.cli.main")
+    calls = []
+    monkeypatch.setattr(cli_main, "configure_cpu_vector_width", lambda: calls.append(1))
+    assert main(["simulate", "--T", "0.1", "--dt", "0.01"]) == 0
+    assert calls == []
+    out = tmp_path / "m.csv"
+    assert main(["batch", "--n", "2", "--T", "0.1", "--dt", "0.01", "--out", str(out)]) == 0
+    assert calls == [1]
+    capsys.readouterr()
+
+
 def test_bad_device_count_is_one_line_status_2(monkeypatch, capsys):
     monkeypatch.setenv("XLA_FLAGS", "")
     monkeypatch.setenv("BSMC_HOST_DEVICES", "many")

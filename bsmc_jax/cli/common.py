@@ -198,9 +198,10 @@ def configure_cpu_vector_width(cpuinfo: str = "/proc/cpuinfo") -> int | None:
 
     XLA prefers 256-bit vectors by default. On the development machine (AMD EPYC with
     AVX-512) 512 made a batch 1.27× faster in float64 and 1.14× in float32 (medians of three
-    alternating processes each, B = 4 096, T = 4 s). A width already set in ``$XLA_FLAGS``
-    is left alone (``--xla_cpu_prefer_vector_width=256`` turns this off). Returns the width
-    set, or ``None``.
+    alternating processes each, B = 4 096, T = 4 s), but the tuner's value-and-gradient at
+    B = 32 1.5× slower, so ``bsmc batch`` alone calls this. A width already set in
+    ``$XLA_FLAGS`` is left alone (``--xla_cpu_prefer_vector_width=256`` turns this off).
+    Returns the width set, or ``None``.
     """
     flags = os.environ.get("XLA_FLAGS", "")
     if _VECTOR_FLAG in flags:

@@ -78,7 +78,10 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     try:
         configure_host_devices()
-        configure_cpu_vector_width()
+        # Wider vectors speed up a batch but slow the tuner's small-batch gradient
+        # (measured 1.5x slower at B = 32), so only the batch command asks for them.
+        if next((a for a in argv if not a.startswith("-")), None) == "batch":
+            configure_cpu_vector_width()
         system_cls = _system_from_argv(argv)
         plugins = _plugins()
         parser = build_parser(system_cls, plugins)
