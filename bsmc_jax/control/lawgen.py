@@ -292,9 +292,17 @@ def source() -> str:
     table = []
     for name, cls in SYSTEMS.items():
         system = cls()
+        bodies: dict[str, str] = {}
         for variant in VARIANTS:
-            parts.append(emit(system, variant))
-            table.append(f"    ({name!r}, {variant!r}): {function_name(system, variant)},")
+            text = emit(system, variant)
+            body = text.split("\n", 2)[2]  # below the signature and the docstring
+            fname = function_name(system, variant)
+            if body in bodies:  # e.g. a virtual control that does not read ẑ2
+                parts.append(f"{fname} = {bodies[body]}  # the same expressions\n")
+            else:
+                bodies[body] = fname
+                parts.append(text)
+            table.append(f"    ({name!r}, {variant!r}): {fname},")
     parts.append("LAWS = {\n" + "\n".join(table) + "\n}\n")
     return "\n\n".join(parts)
 
