@@ -22,7 +22,9 @@ from .control.bsmc import ControlOutput as ControlOutput
 from .control.bsmc import bsmc_control as bsmc_control
 from .control.bsmc import switching as switching
 from .control.gains import Gains as Gains
+from .control.gains import ScheduledGains as ScheduledGains
 from .control.gains import validate_gains as validate_gains
+from .control.gains import validate_schedule as validate_schedule
 from .io.files import atomic_write_bytes as atomic_write_bytes
 from .io.files import read_json as read_json
 from .io.gains_file import GainsFile as GainsFile

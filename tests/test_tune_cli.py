@@ -48,8 +48,16 @@ def tuned(tmp_path_factory):
     return d, res
 
 
-def test_tune_writes_a_gains_file_whose_metrics_bsmc_batch_reproduces(tuned):
-    d, res = tuned
+@pytest.fixture(scope="module")
+def tuned_scheduled(tmp_path_factory):
+    d = tmp_path_factory.mktemp("tune_scheduled")
+    args = [*TINY, "--knots", "3", "--out", "g.json", "--plot", "curve.png", "--seed", "5"]
+    return d, _run(["tune", *args], d)
+
+
+@pytest.mark.parametrize("which", ["constant", "scheduled"])
+def test_tune_writes_a_gains_file_whose_metrics_bsmc_batch_reproduces(which, request):
+    d, res = request.getfixturevalue("tuned" if which == "constant" else "tuned_scheduled")
     assert res.returncode == 0, res.stderr
     doc = json.loads((d / "g.json").read_text())
     assert doc["schema"] == "bsmc-gains/2" and doc["system"] == "cart-pole"
@@ -61,6 +69,12 @@ def test_tune_writes_a_gains_file_whose_metrics_bsmc_batch_reproduces(tuned):
     sc = prov["scenarios"]
     assert sc["validation"] == {"seed": 6, "n": 3} and sc["train"] == {"seed": 5, "n": 3}
     assert doc["controller"]["u_max"] == 30.0
+    if which == "scheduled":
+        g = doc["gains"]
+        assert g["variable"] == "theta" and g["knots"] == pytest.approx([0.0, 0.35, 0.7])
+        assert len(g["eta"]) == len(g["gamma"]) == 3 and prov["knots"] == 3
+        assert "tuned schedule (|theta| [rad]" in res.stdout
+    assert "method: gradient" in res.stdout
     assert "validation batch" in res.stdout and "initial" in res.stdout
     assert (d / "curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     # Re-simulate the written gains on the recorded validation scenarios with bsmc batch.
@@ -118,6 +132,14 @@ def test_tune_writes_a_gains_file_whose_metrics_bsmc_batch_reproduces(tuned):
         (["--lr", "0"], "lr must be a finite number > 0"),
         (["--T", "1.005"], "whole number of steps"),
         (["--out", "g.txt"], "must end in .json"),
+        (["--knots", "0"], "--knots: must be >= 1, got 0"),
+        (["--knots", "1.5"], "--knots: must be an integer, got '1.5'"),
+        (["--budget", "0"], "--budget must be > 0 seconds"),
+        (["--budget", "-3"], "--budget must be > 0 seconds"),
+        (["--method", "annealing"], "invalid choice: 'annealing'"),
+        (["--warm-start", "20"], "warm-start horizon must be > 0 and shorter than T"),
+        (["--method", "cmaes", "--restarts", "2"], "restarts apply to the gradient methods"),
+        (["--budget", "5", "--checkpoint", "ck"], "--checkpoint works with --method gradient"),
     ],
 )
 def test_bad_input_is_one_line_and_status_2(args, message, tmp_path, capsys, monkeypatch):
@@ -131,6 +153,21 @@ def test_bad_input_is_one_line_and_status_2(args, message, tmp_path, capsys, mon
     assert sorted(p.name for p in tmp_path.iterdir()) == ["gains.json"]
 
 
+def test_a_method_whose_extra_is_missing_names_the_extra(tmp_path, capsys, monkeypatch):
+    import importlib.util
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(
+        importlib.util, "find_spec", lambda name, *a: None if name == "cmaes" else real(name, *a)
+    )
+    monkeypatch.chdir(tmp_path)
+    for method in ("cmaes", "hybrid"):
+        assert main(["tune", "--method", method]) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and "pip install 'bsmc_jax[cmaes]'" in err, err
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_resume_from_a_checkpoint_of_other_settings_is_refused(tmp_path, capsys, monkeypatch):
     from tuning.tuner import History, TuneConfig, Tuner, save_checkpoint
 
@@ -138,7 +175,7 @@ def test_resume_from_a_checkpoint_of_other_settings_is_refused(tmp_path, capsys,
     cfg = TuneConfig(steps=3)
     tu = Tuner(cfg)
     best = {"cost": 1.0, "z": [0.0] * 8, "step": 0, "since": 0}
-    save_checkpoint(tmp_path / "ck", cfg, tu.init_state(), best, History([], [], [], [], []))
+    save_checkpoint(tmp_path / "ck", cfg, tu.init_state(), best, History([], [], [], [], [], []))
     assert main(["tune", "--steps", "4", "--checkpoint", "ck", "--resume"]) == 2
     err = capsys.readouterr().err.strip()
     assert "made with other settings" in err and len(err.splitlines()) == 1

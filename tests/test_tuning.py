@@ -118,7 +118,9 @@ def test_resume_after_interrupt_equals_uninterrupted_run(tiny_tuner, tmp_path):
     resumed = tune(TINY, tuner=tiny_tuner, checkpoint=tmp_path, resume=True)
     np.testing.assert_array_equal(resumed.gains.eta, full.gains.eta)
     np.testing.assert_array_equal(resumed.gains.gamma, full.gains.gamma)
-    assert resumed.history == full.history
+    # Everything but the wall-clock times, which no two runs share.
+    assert resumed.history._replace(time=None) == full.history._replace(time=None)
+    assert len(resumed.history.time) == len(full.history.time)
     other = dataclasses.replace(TINY, lr=0.01)
     with pytest.raises(TuneError, match="other settings"):
         tune(other, tuner=Tuner(other), checkpoint=tmp_path, resume=True)
@@ -129,8 +131,8 @@ def test_non_finite_objective_stops_and_keeps_the_best_gains(tiny_tuner):
     # compiled step's result at step 2 is replaced by a NaN cost flagged as non-finite.
     step = tiny_tuner.step
 
-    def faulty(state, train):
-        new, J, finite = step(state, train)
+    def faulty(state, train, lr=None):
+        new, J, finite = step(state, train, lr)
         bad = int(new.step) == 2
         return new, jnp.where(bad, jnp.nan, J), finite & (not bad)
 
@@ -146,14 +148,14 @@ def test_non_finite_objective_stops_and_keeps_the_best_gains(tiny_tuner):
     k = int(np.argmin(np.asarray(tiny_tuner.evaluate(z0, tiny_tuner.val)[0])))
     np.testing.assert_allclose(
         np.concatenate([res.gains.eta, res.gains.gamma]),
-        np.asarray(to_gains(z0[k], TINY.bounds)),
+        np.asarray(to_gains(z0[k, 0], TINY.bounds)),
         rtol=1e-12,
     )
 
 
 def test_restarts_keep_the_best_start_on_validation(tiny_tuner):
     state = tiny_tuner.init_state()
-    assert state.z.shape == (2, 8)
+    assert state.z.shape == (2, 1, 8)  # two starts of one knot (constant gains)
     assert not np.allclose(state.z[0], state.z[1])
     res = tune(TINY, tuner=tiny_tuner)
     J, _ = tiny_tuner.evaluate(state.z, tiny_tuner.val)

@@ -23,6 +23,7 @@ from bsmc_jax.cli import common as cli
 from bsmc_jax.cli.common import BadInput
 
 DEFAULT_OUT = "gains.json"
+DEFAULT_METHOD = "gradient"
 _OTHER_OBJECTIVE_KEYS = {
     "energy": "w_energy",
     "tv": "w_tv",
@@ -39,7 +40,7 @@ def _output_states(S) -> list[str]:
 
 def add_parser(sub, S) -> None:
     """Add the ``tune`` sub-command for system class ``S`` to ``bsmc``'s sub-parsers."""
-    from .tuner import OPTIMIZERS, SCHEDULES, TuneConfig
+    from .tuner import METHODS, OPTIMIZERS, SCHEDULES, TuneConfig
 
     d = TuneConfig.for_system(S.name)
     tun = sub.add_parser(
@@ -109,7 +110,47 @@ def add_parser(sub, S) -> None:
     )
     cli.add_bound_options(n, S)
     o = tun.add_argument_group("optimisation")
-    o.add_argument("--steps", type=int, default=d.steps, help=f"gradient steps ({d.steps})")
+    o.add_argument(
+        "--method",
+        choices=METHODS,
+        default=d.method,
+        help=f"gradient (an optax optimizer, --optimizer), lbfgs, cmaes (CMA-ES, needs the "
+        f"cmaes extra) or hybrid (CMA-ES on constant gains for a third of the run, then "
+        f"gradient on the schedule) ({d.method})",
+    )
+    o.add_argument(
+        "--knots",
+        type=cli.positive_int("--knots"),
+        default=d.knots,
+        help=f"gains scheduled on |{S.schedule_variable}| with K knots evenly spaced on "
+        f"[0, {S.schedule_span:g}] {S.state_units[S.state_names.index(S.schedule_variable)]}; "
+        f"1 = constant gains ({d.knots})",
+    )
+    o.add_argument(
+        "--budget",
+        type=cli.finite("--budget"),
+        metavar="SECONDS",
+        help="stop after this much tuning time (compilation excluded); learning-rate "
+        "schedules run over it (default: count --steps)",
+    )
+    o.add_argument(
+        "--steps",
+        type=int,
+        default=None,
+        help=f"units of work: gradient steps, L-BFGS iterations or CMA-ES generations "
+        f"({d.steps}; no limit with --budget)",
+    )
+    o.add_argument(
+        "--popsize",
+        type=cli.positive_int("--popsize"),
+        help="CMA-ES population (4 + 3 ln d for d parameters)",
+    )
+    o.add_argument(
+        "--warm-start",
+        type=cli.finite("--warm-start"),
+        metavar="T_SHORT",
+        help="tune on the horizon T_SHORT [s] for the first half of the run, then on --T",
+    )
     o.add_argument(
         "--lr",
         type=cli.finite("--lr"),
@@ -239,6 +280,31 @@ def _parse_objective(text: str, aggregate: str, S) -> Any:
         raise BadInput(f"--objective: {e}") from None
 
 
+def _init_rows(gains, knots: int, S) -> tuple:
+    """The start gains for ``knots`` knots: 8 numbers (constant gains), or one row per knot
+    read off a scheduled file's schedule at the tuner's knots."""
+    import numpy as np
+
+    from bsmc_jax import ScheduledGains
+
+    if not isinstance(gains, ScheduledGains):
+        return tuple(np.concatenate([gains.eta, gains.gamma]).tolist())
+    from .tuner import TuneConfig
+
+    at = TuneConfig.for_system(S.name, knots=knots, schedule_variable=gains.variable).knot_values
+    cols = np.concatenate([np.asarray(gains.eta), np.asarray(gains.gamma)], axis=1)
+    rows = np.stack([np.interp(at, np.asarray(gains.knots), c) for c in cols.T], axis=1)
+    return tuple(map(tuple, rows.tolist())) if knots > 1 else tuple(rows[0].tolist())
+
+
+def _rows(gains):
+    """Gains as the tuner's ``(K, 8)`` rows (``(8,)`` for constant gains)."""
+    import numpy as np
+
+    eta, gamma = np.asarray(gains.eta), np.asarray(gains.gamma)
+    return np.concatenate([eta, gamma], axis=-1)
+
+
 def _hard_metrics(ctrl, scenarios, cfg, J: float) -> dict:
     """The metrics of a batch as ``bsmc batch`` computes them, plus the objective."""
     from bsmc_jax import simulate_batch, summarize
@@ -305,15 +371,23 @@ def _table(before: dict, after: dict, S) -> str:
     return "\n".join(lines)
 
 
-def _plot_bytes(hist, fmt: str, S) -> bytes:
+def _plot_bytes(hist, fmt: str, S, gains=None, variable: str | None = None) -> bytes:
+    """The cost and settling time against step, and, for scheduled gains, the tuned
+    schedules."""
     import io
 
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import numpy as np
 
-    fig, (a1, a2) = plt.subplots(2, 1, figsize=(7, 6), sharex=True)
+    from bsmc_jax import ScheduledGains
+
+    scheduled = isinstance(gains, ScheduledGains)
+    rows = 4 if scheduled else 2
+    fig, axes = plt.subplots(rows, 1, figsize=(7, 3 * rows))
+    a1, a2 = axes[0], axes[1]
     a1.plot(hist.step, hist.train_cost, label="training batch", lw=1)
     a1.plot(hist.val_step, hist.val_cost, "o-", label="validation batch", ms=3)
     a1.set_ylabel("objective J [–]")
@@ -324,9 +398,19 @@ def _plot_bytes(hist, fmt: str, S) -> bytes:
         ys = [v[k] for v in hist.val_settling]
         a2.plot(hist.val_step, ys, f"{marker}-", ms=3, label=cli.symbol(o.label))
     a2.set_ylabel("hard settling time [s]\n(validation mean, settled runs)")
-    a2.set_xlabel("gradient step")
+    a2.set_xlabel("step (gradient step, L-BFGS iteration or CMA-ES generation)")
     a2.legend()
     a2.grid(alpha=0.3)
+    if scheduled:
+        unit = S.state_units[S.state_names.index(variable)]
+        knots = np.asarray(gains.knots)
+        for ax, vals, name in ((axes[2], gains.eta, "η"), (axes[3], gains.gamma, "γ")):
+            for j in range(4):
+                ax.plot(knots, np.asarray(vals)[:, j], "o-", ms=3, label=f"{name}{j + 1}")
+            ax.set_ylabel(f"tuned {name}")
+            ax.set_xlabel(f"|{variable}| [{unit}] (knots marked; held constant beyond)")
+            ax.legend(ncol=4, fontsize=8)
+            ax.grid(alpha=0.3)
     fig.suptitle("bsmc tune: cost and settling time against step")
     fig.tight_layout()
     buf = io.BytesIO()
@@ -340,8 +424,23 @@ def run(args: argparse.Namespace, S) -> int:
     argv = list(sys.argv)
     out = cli.check_output(args.out, "--out", (".json",))
     plot = cli.check_output(args.plot, "--plot", cli.PLOT_FORMATS)
-    if args.steps <= 0:
+    if args.steps is not None and args.steps <= 0:
         raise BadInput(f"--steps must be > 0, got {args.steps}")
+    if args.budget is not None and args.budget <= 0:
+        raise BadInput(f"--budget must be > 0 seconds, got {args.budget:g}")
+    if args.method in ("cmaes", "hybrid"):
+        import importlib.util
+
+        if importlib.util.find_spec("cmaes") is None:
+            raise BadInput(
+                f"--method {args.method} needs the 'cmaes' package: pip install 'bsmc_jax[cmaes]'"
+            )
+    if args.checkpoint and (args.budget is not None or args.method in ("cmaes", "hybrid")):
+        raise BadInput(
+            "--checkpoint works with --method gradient or lbfgs counted in --steps, "
+            "not with --budget or CMA-ES"
+        )
+    steps = args.steps if args.steps is not None else (10**9 if args.budget else 60)
     if args.resume and not args.checkpoint:
         raise BadInput("--resume needs --checkpoint DIR")
     if args.checkpoint:
@@ -402,7 +501,7 @@ def run(args: argparse.Namespace, S) -> int:
             objective=objective,
             ranges=ranges,
             bounds=Bounds(low=tuple(lo), high=tuple(hi)),
-            init=tuple(np.concatenate([spec.gains.eta, spec.gains.gamma]).tolist()),
+            init=_init_rows(spec.gains, args.knots, S),
             variant=args.variant or spec.variant,
             switching=args.switching or spec.switching,
             epsilon=spec.epsilon if args.epsilon is None else args.epsilon,
@@ -413,7 +512,13 @@ def run(args: argparse.Namespace, S) -> int:
             T=args.T,
             dt=args.dt,
             mode=args.mode,
-            steps=args.steps,
+            steps=steps,
+            knots=args.knots,
+            method=args.method,
+            budget=args.budget,
+            popsize=args.popsize,
+            warm_T=args.warm_start,
+            schedule_variable=getattr(spec.gains, "variable", None),
             lr=args.lr,
             optimizer=args.optimizer,
             schedule=args.schedule,
@@ -460,11 +565,27 @@ def run(args: argparse.Namespace, S) -> int:
             float(tuner.evaluate(z, tuner.val)[0][0]),
         )
 
-    theta0 = np.asarray(cfg.init)
+    theta0 = cfg.init_theta
+    unit = S.state_units[S.state_names.index(cfg.variable)]
+    gains_kind = (
+        "constant gains"
+        if cfg.knots == 1
+        else f"gains scheduled on |{cfg.variable}|, {cfg.knots} knots on "
+        f"[0, {cfg.knot_values[-1]:g}] {unit}"
+    )
+    how = {
+        "gradient": f"gradient ({cfg.optimizer}, lr {cfg.lr:g} {cfg.schedule}, --grad {cfg.grad})",
+        "lbfgs": "L-BFGS (optax, zoom line search)",
+        "cmaes": "CMA-ES (cmaes)",
+        "hybrid": f"hybrid: CMA-ES on constant gains, then {cfg.optimizer} on the schedule",
+    }[cfg.method]
+    if args.method == DEFAULT_METHOD and "--method" not in " ".join(argv):
+        how += " — the default, best for the default settings in experiments/bench_tuners.py"
+    limit = f"{cfg.budget:g} s budget" if cfg.budget is not None else f"{cfg.steps} steps"
     print(
         f"bsmc tune: {cfg.n_train} training + {cfg.n_val} validation scenarios, T = {cfg.T:g} s, "
-        f"dt = {cfg.dt:g} s, {cfg.mode}, u_max = {cfg.u_max:g} N, {cfg.optimizer} lr "
-        f"{cfg.lr:g}, {cfg.steps} steps, --grad {cfg.grad}, {args.dtype}",
+        f"dt = {cfg.dt:g} s, {cfg.mode}, u_max = {cfg.u_max:g} {S.input_unit}, {gains_kind}, "
+        f"{limit}, {args.dtype}\nmethod: {how}",
         flush=True,
     )
     J0_train, J0_val = costs(theta0)
@@ -483,7 +604,8 @@ def run(args: argparse.Namespace, S) -> int:
         if not show:
             return
         el = time.perf_counter() - t_start
-        bar = "#" * int(24 * step / cfg.steps)
+        frac = tuner.clock / cfg.budget if cfg.budget else step / cfg.steps
+        bar = "#" * int(24 * min(frac, 1.0))
         val = (
             f" | val {last_val['cost']:.4g}, "
             + ", ".join(
@@ -494,8 +616,9 @@ def run(args: argparse.Namespace, S) -> int:
             else ""
         )
         end = "\n" if step == cfg.steps else "\r"
+        of = f"{tuner.clock:.0f}/{cfg.budget:g} s" if cfg.budget else f"{step}/{cfg.steps}"
         print(
-            f"\r[{bar:<24}] step {step}/{cfg.steps} {el:.0f} s | train {J:.4g}{val}",
+            f"\r[{bar:<24}] step {step} ({of}) {el:.0f} s | train {J:.4g}{val}",
             end=end,
             file=sys.stderr,
             flush=True,
@@ -525,7 +648,7 @@ def run(args: argparse.Namespace, S) -> int:
         return 130
     elapsed = time.perf_counter() - t_start
 
-    theta = np.concatenate([result.gains.eta, result.gains.gamma])
+    theta = _rows(result.gains)
     J_train, J_val = costs(theta)
     tuned = controller(theta)
     final = {
@@ -569,7 +692,14 @@ def run(args: argparse.Namespace, S) -> int:
             "steps_to_within_5_percent": within,
             "stopped": result.stopped,
             "wall_time_s": elapsed,
-            "initial_gains": {"eta": list(cfg.init[:4]), "gamma": list(cfg.init[4:])},
+            "compile_s": result.compile_s,
+            "tuning_s": result.tuning_s,
+            "method": cfg.method,
+            "knots": cfg.knots,
+            "initial_gains": {
+                "eta": theta0[:, :4].tolist() if cfg.knots > 1 else theta0[0, :4].tolist(),
+                "gamma": theta0[:, 4:].tolist() if cfg.knots > 1 else theta0[0, 4:].tolist(),
+            },
             "tuner": {k: v for k, v in cfg.to_json().items() if k not in ("objective", "ranges")},
             "scenarios": {
                 "ranges": cfg.ranges.to_json(),
@@ -590,16 +720,23 @@ def run(args: argparse.Namespace, S) -> int:
     if plot is not None:
         from bsmc_jax import atomic_write_bytes
 
-        atomic_write_bytes(plot, _plot_bytes(hist, plot.suffix[1:].lower(), S))
+        fmt = plot.suffix[1:].lower()
+        atomic_write_bytes(plot, _plot_bytes(hist, fmt, S, result.gains, cfg.variable))
 
     print(_table(initial["validation"], final["validation"], S))
     g = result.gains
-    print(f"tuned η = {np.round(g.eta, 4).tolist()}, γ = {np.round(g.gamma, 5).tolist()}")
+    if cfg.knots == 1:
+        print(f"tuned η = {np.round(g.eta, 4).tolist()}, γ = {np.round(g.gamma, 5).tolist()}")
+    else:
+        print(f"tuned schedule (|{cfg.variable}| [{unit}]: η1..η4, γ1..γ4):")
+        for k, e, gm in zip(g.knots, g.eta, g.gamma, strict=True):
+            print(f"  {k:7.4g}: {np.round(e, 3).tolist()}, {np.round(gm, 4).tolist()}")
     drop = 100 * (J0_val - J_val) / J0_val if J0_val else math.nan
     print(
         f"validation objective {J0_val:.4g} -> {J_val:.4g} ({drop:.1f} % lower); best at step "
         f"{result.best_step} of {result.steps_done}; within 5 % of it from step "
-        f"{within if within is not None else '—'}; {result.stopped}; {elapsed:.0f} s"
+        f"{within if within is not None else '—'}; {result.stopped}; {elapsed:.0f} s "
+        f"({result.compile_s:.0f} s compiling, {result.tuning_s:.0f} s tuning)"
     )
     print(f"wrote {out}")
     if plot is not None:

@@ -1,13 +1,25 @@
-"""Gradient-descent tuning of the eight BSMC gains through the batched simulation, for any
-system.
+"""Tuning of the eight BSMC gains — constant, or scheduled on a state with ``K`` knots —
+through the batched simulation, for any system.
 
-One jitted step: sample (or reuse) the training scenarios, evaluate the objective and its
-gradient with respect to unconstrained parameters ``z`` (reverse mode with ``jax.checkpoint``
-on the scan body, or forward-mode sensitivities), update ``z`` with optax. The gains are
+The parameters are unconstrained ``z`` of shape ``(K, 8)``; the gains are
 ``lo·(hi/lo)^σ(z)`` inside user bounds (``lo + (hi − lo)·σ(z)`` where ``lo = 0``), so every
-iterate is feasible. Every ``val_every`` steps the held-out validation batch is evaluated;
-the gains that scored best on it are kept, and training stops early after ``patience``
-validations without improvement.
+iterate is feasible, and with ``K > 1`` row ``k`` holds the gains at knot ``k`` (interpolated
+linearly in the gains between knots). Methods, one unit of work at a time:
+
+* ``gradient``: one jitted step — the objective and its gradient with respect to ``z``
+  (reverse mode with ``jax.checkpoint`` on the scan body, or forward-mode sensitivities),
+  then an optax update (Adam by default), several perturbed starts vmapped together;
+* ``lbfgs``: ``optax.lbfgs`` with its zoom line search, one iteration per unit;
+* ``cmaes``: CMA-ES (the ``cmaes`` package, extra ``bsmc_jax[cmaes]``), one generation per
+  unit, the population evaluated as one vmapped batch;
+* ``hybrid``: CMA-ES on constant gains for the first third of the run, then the gradient
+  method on the ``K``-knot schedule from CMA-ES's mean.
+
+A run ends after ``steps`` units or, with ``budget``, when that many seconds of tuning have
+passed (compilation excluded and counted apart); learning-rate schedules run over the steps or
+the budget. Every ``val_every`` units the held-out validation batch is evaluated; the gains
+that scored best on it are kept, and training stops early after ``patience`` validations
+without improvement.
 """
 
 from __future__ import annotations
@@ -17,6 +29,7 @@ import hashlib
 import json
 import math
 import os
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -32,6 +45,7 @@ from bsmc_jax import (
     Gains,
     Limits,
     ScenarioRanges,
+    ScheduledGains,
     atomic_write_bytes,
     get_system,
     num_steps,
@@ -42,6 +56,9 @@ from bsmc_jax import (
 from .objective import Objective, ScenarioCost, aggregate, scenario_cost
 
 GRAD_MODES = ("rev", "fwd")
+METHODS = ("gradient", "lbfgs", "cmaes", "hybrid")
+#: Fraction of a hybrid run spent on CMA-ES over the constant gains.
+HYBRID_CMAES_FRACTION = 1.0 / 3.0
 SCHEDULES = ("constant", "cosine", "exponential")
 #: optax optimizers accepted by name (each takes ``learning_rate``).
 OPTIMIZERS = (
@@ -85,12 +102,15 @@ class Bounds:
                 raise TuneError(f"bounds for {g}: lower {lo} must be {'> 0' if i < 4 else '>= 0'}")
 
     def check(self, theta: np.ndarray, what: str) -> None:
-        for i, v in enumerate(theta):
-            if not self.low[i] < v < self.high[i]:
-                raise TuneError(
-                    f"{what} {GAIN_NAMES[i]} = {v:g} is outside the bounds "
-                    f"({self.low[i]:g}, {self.high[i]:g})"
-                )
+        theta = np.asarray(theta, np.float64)
+        for k, row in enumerate(theta.reshape(-1, 8)):
+            at = f" at knot {k}" if theta.ndim == 2 and theta.shape[0] > 1 else ""
+            for i, v in enumerate(row):
+                if not self.low[i] < v < self.high[i]:
+                    raise TuneError(
+                        f"{what} {GAIN_NAMES[i]}{at} = {v:g} is outside the bounds "
+                        f"({self.low[i]:g}, {self.high[i]:g})"
+                    )
 
     def to_json(self) -> dict:
         return {"low": list(self.low), "high": list(self.high)}
@@ -156,6 +176,15 @@ class TuneConfig:
     patience: int = 0
     u_max: float = 30.0
     bounds_state: tuple[tuple[str, float], ...] | None = None
+    knots: int = 1
+    schedule_variable: str | None = None  # None: the system's default
+    schedule_span: float | None = None  # largest knot; None: the system's default
+    method: str = "gradient"
+    budget: float | None = None  # seconds of tuning (compilation excluded); None: `steps`
+    popsize: int | None = None  # CMA-ES population; None: 4 + ⌊3 ln d⌋
+    sigma0: float = 0.5  # CMA-ES initial step, in z
+    warm_T: float | None = None  # short horizon of a warm start; None: none
+    warm_fraction: float = 0.5  # share of the run on the short horizon (at most 0.7)
 
     @classmethod
     def for_system(cls, system: str, **kwargs) -> TuneConfig:
@@ -190,8 +219,42 @@ class TuneConfig:
             if not isinstance(v, int) or v < 1:
                 raise TuneError(f"{name} must be a positive integer, got {v!r}")
 
-        for name in ("n_train", "n_val", "steps", "restarts", "val_every"):
+        for name in ("n_train", "n_val", "steps", "restarts", "val_every", "knots"):
             positive_int(name)
+        if self.method not in METHODS:
+            raise TuneError(f"unknown method {self.method!r}; expected one of {', '.join(METHODS)}")
+        if self.budget is not None and not (math.isfinite(self.budget) and self.budget > 0):
+            raise TuneError(f"budget must be a finite number of seconds > 0, got {self.budget}")
+        if self.popsize is not None and (not isinstance(self.popsize, int) or self.popsize < 2):
+            raise TuneError(f"popsize must be an integer >= 2, got {self.popsize!r}")
+        if not (math.isfinite(self.sigma0) and self.sigma0 > 0):
+            raise TuneError(f"sigma0 must be > 0, got {self.sigma0}")
+        if self.restarts > 1 and self.method in ("cmaes", "hybrid"):
+            raise TuneError(f"restarts apply to the gradient methods, not {self.method}")
+        variable = self.schedule_variable or sc.schedule_variable
+        if variable not in sc.state_names:
+            raise TuneError(
+                f"schedule variable {variable!r} is not a state of {self.system} "
+                f"(states: {', '.join(sc.state_names)})"
+            )
+        span = sc.schedule_span if self.schedule_span is None else self.schedule_span
+        if not (math.isfinite(span) and span > 0):
+            raise TuneError(f"schedule span must be > 0, got {span}")
+        if self.warm_T is not None:
+            if not 0 < self.warm_fraction <= 0.7:
+                raise TuneError(
+                    f"warm_fraction must be in (0, 0.7] (the full horizon gets at least 30 % "
+                    f"of the run), got {self.warm_fraction}"
+                )
+            if not (0 < self.warm_T < self.T):
+                raise TuneError(
+                    f"the warm-start horizon must be > 0 and shorter than T = {self.T:g} s, "
+                    f"got {self.warm_T:g} s"
+                )
+            try:
+                num_steps(self.warm_T, self.dt)
+            except ValueError as e:
+                raise TuneError(f"warm start: {e}") from None
         if not isinstance(self.patience, int) or self.patience < 0:
             raise TuneError(f"patience must be an integer >= 0, got {self.patience!r}")
         if self.grad not in GRAD_MODES:
@@ -210,7 +273,32 @@ class TuneConfig:
             num_steps(self.T, self.dt)
         except ValueError as e:
             raise TuneError(str(e)) from None
-        self.bounds.check(np.asarray(self.init), "initial gain")
+        init = np.asarray(self.init, np.float64)
+        if init.shape not in ((8,), (self.knots, 8)):
+            raise TuneError(
+                f"init must be 8 gains or one row of 8 per knot ({self.knots} × 8), "
+                f"got shape {init.shape}"
+            )
+        self.bounds.check(init, "initial gain")
+
+    @property
+    def variable(self) -> str:
+        """The state the gains are scheduled on."""
+        return self.schedule_variable or system_class(self.system).schedule_variable
+
+    @property
+    def knot_values(self) -> np.ndarray:
+        """The knots, ``K`` values of ``|x_variable|`` evenly spaced on ``[0, span]``."""
+        if self.knots == 1:
+            return np.zeros(1)
+        span = self.schedule_span or system_class(self.system).schedule_span
+        return np.linspace(0.0, span, self.knots)
+
+    @property
+    def init_theta(self) -> np.ndarray:
+        """The starting gains as ``(K, 8)``."""
+        init = np.asarray(self.init, np.float64)
+        return np.tile(init, (self.knots, 1)) if init.ndim == 1 else init
 
     def fingerprint(self) -> str:
         """Hash of every setting (the step count included: the schedule depends on it)."""
@@ -221,7 +309,7 @@ class TuneConfig:
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         d["ranges"] = self.ranges.to_json()
         d["bounds"] = self.bounds.to_json()
-        d["init"] = list(self.init)
+        d["init"] = np.asarray(self.init, np.float64).tolist()
         d["u_max"] = None if math.isinf(self.u_max) else self.u_max
         d["objective"] = self.objective.to_json(system_class(self.system))
         d["bounds_state"] = None if self.bounds_state is None else dict(self.bounds_state)
@@ -234,14 +322,16 @@ class TuneConfig:
 
 
 class History(NamedTuple):
-    """Per step: training cost; per validation: cost and the mean hard settling time of each
-    output (settled runs; one list per validation)."""
+    """Per unit (step or generation): training cost and the tuning clock [s] at its end; per
+    validation: cost and the mean hard settling time of each output (settled runs; one list
+    per validation)."""
 
     step: list
     train_cost: list
     val_step: list
     val_cost: list
     val_settling: list
+    time: list
 
 
 class TuneResult(NamedTuple):
@@ -249,16 +339,19 @@ class TuneResult(NamedTuple):
     best_step: int
     steps_done: int
     history: History
-    stopped: str  # "finished", "early stop", "non-finite objective"
+    stopped: str  # "finished", "budget", "early stop", "non-finite objective"
     best_val_cost: float
+    compile_s: float = 0.0  # seconds spent compiling (outside the budget)
+    tuning_s: float = 0.0  # seconds of the tuning loop itself (what a budget counts)
 
 
 def controller(theta: jax.Array, cfg: TuneConfig) -> BSMC:
-    """The controller of gains ``theta`` (8,) on ``cfg``'s system, in ``theta``'s dtype."""
+    """The controller of gains ``theta`` on ``cfg``'s system, in ``theta``'s dtype: ``(8,)``
+    or ``(1, 8)`` constant gains, ``(K, 8)`` the gains at ``cfg``'s ``K`` knots."""
     theta = jnp.asarray(theta)
     system = jax.tree.map(lambda v: jnp.asarray(v, theta.dtype), get_system(cfg.system))
     return BSMC(
-        gains=Gains(eta=theta[:4], gamma=theta[4:]),
+        gains=gains_of(theta, cfg),
         epsilon=jnp.asarray(cfg.epsilon, theta.dtype),
         system=system,
         variant=cfg.variant,
@@ -266,8 +359,24 @@ def controller(theta: jax.Array, cfg: TuneConfig) -> BSMC:
     )
 
 
+def gains_of(theta: jax.Array, cfg: TuneConfig) -> Gains | ScheduledGains:
+    """The gains ``theta`` (``(8,)``, ``(1, 8)`` or ``(K, 8)``) as the law takes them."""
+    theta = jnp.asarray(theta)
+    rows = theta.reshape(-1, 8)
+    if rows.shape[0] == 1:
+        return Gains(eta=rows[0, :4], gamma=rows[0, 4:])
+    if rows.shape[0] != cfg.knots:
+        raise TuneError(f"{rows.shape[0]} rows of gains for {cfg.knots} knots")
+    return ScheduledGains(
+        variable=cfg.variable,
+        knots=jnp.asarray(cfg.knot_values, theta.dtype),
+        eta=rows[:, :4],
+        gamma=rows[:, 4:],
+    )
+
+
 def batch_parts(theta: jax.Array, scenarios, cfg: TuneConfig) -> ScenarioCost:
-    """Per-scenario objective parts for gains ``theta`` (8,), vmapped over ``scenarios``.
+    """Per-scenario objective parts for gains ``theta`` (``(K, 8)``), vmapped over ``scenarios``.
 
     With several local devices (and a batch that divides evenly) each device simulates its
     share (``shard_map``): the partitioner, left to itself, runs the reverse-mode scan of a
@@ -339,21 +448,37 @@ def value_and_grad(cfg: TuneConfig) -> Callable:
     return fwd
 
 
-def make_optimizer(cfg: TuneConfig) -> optax.GradientTransformation:
+def lr_at(cfg: TuneConfig, progress: float) -> float:
+    """The learning rate at ``progress`` ∈ [0, 1] of the run (of its steps, or its budget)."""
+    p = min(max(progress, 0.0), 1.0)
     if cfg.schedule == "constant":
-        lr = cfg.lr
-    elif cfg.schedule == "cosine":
-        lr = optax.cosine_decay_schedule(cfg.lr, cfg.steps, alpha=0.1)
-    else:
-        lr = optax.exponential_decay(cfg.lr, cfg.steps, 0.1)
-    opt = getattr(optax, cfg.optimizer)(learning_rate=lr)
+        return cfg.lr
+    if cfg.schedule == "cosine":  # to 10 % of the initial rate
+        return cfg.lr * (0.1 + 0.9 * 0.5 * (1.0 + math.cos(math.pi * p)))
+    return cfg.lr * 0.1**p  # exponential, to 10 %
+
+
+def make_optimizer(cfg: TuneConfig) -> optax.GradientTransformation:
+    """The first-order optimizer, its learning rate a hyperparameter set at every step."""
+    opt = optax.inject_hyperparams(getattr(optax, cfg.optimizer))(learning_rate=cfg.lr)
     if cfg.clip > 0:
         opt = optax.chain(optax.clip_by_global_norm(cfg.clip), opt)
     return opt
 
 
+def _with_lr(opt_state: Any, lr: jax.Array) -> Any:
+    """``opt_state`` with its injected learning rate replaced by ``lr``."""
+    if hasattr(opt_state, "hyperparams"):
+        hp = dict(opt_state.hyperparams)
+        hp["learning_rate"] = jnp.asarray(lr, jnp.asarray(hp["learning_rate"]).dtype)
+        return opt_state._replace(hyperparams=hp)
+    if type(opt_state) is tuple:  # optax.chain's state
+        return tuple(_with_lr(s, lr) for s in opt_state)
+    return opt_state
+
+
 class TrainState(NamedTuple):
-    z: jax.Array  # (K, 8) unconstrained parameters, one row per start
+    z: jax.Array  # (S, K, 8) unconstrained parameters, one (K, 8) block per start
     opt_state: Any
     step: jax.Array
 
@@ -382,7 +507,10 @@ def _place(tree, sharding):
 
 
 class Tuner:
-    """The jitted pieces of one tuning configuration."""
+    """The compiled pieces of one tuning configuration.
+
+    Each function is compiled ahead of time on first use for its argument shapes and kept;
+    :attr:`compile_s` sums the seconds spent compiling, which budgets exclude."""
 
     def __init__(self, cfg: TuneConfig, dtype=jnp.float64):
         self.cfg = cfg
@@ -394,27 +522,56 @@ class Tuner:
         self.sharding = batch_sharding(cfg.n_train)
         self.train = _place(self.train, self.sharding)
         self.val = _place(self.val, batch_sharding(cfg.n_val))
-        self.traces = 0  # how often the step function was traced (compiled)
+        self.traces = 0  # how often the gradient step was traced (compiled)
+        self.compile_s = 0.0
+        self._compiled: dict = {}
         vg = value_and_grad(cfg)
         loss = make_loss(cfg)
         minibatch_key = jax.random.key(cfg.seeds["minibatch"])
 
-        def one_start(z, opt_state, scenarios):
+        def minibatch(state: TrainState, train):
+            if not cfg.resample:
+                return train
+            key = jax.random.fold_in(minibatch_key, state.step)
+            train = sample_scenarios(key, cfg.n_train, cfg.ranges, dtype=self.dtype)
+            if self.sharding is not None:
+                train = jax.lax.with_sharding_constraint(train, self.sharding)
+            return train
+
+        def one_start(z, opt_state, scenarios, lr):
             (J, parts), g = vg(z, scenarios)
             finite = jnp.isfinite(J) & jnp.all(jnp.isfinite(g))
-            updates, new_opt = self.opt.update(g, opt_state, z)
+            updates, new_opt = self.opt.update(g, _with_lr(opt_state, lr), z)
             new_z = optax.apply_updates(z, updates)
             keep = lambda a, b: jnp.where(finite, a, b)  # noqa: E731
             return keep(new_z, z), jax.tree.map(keep, new_opt, opt_state), J, finite
 
-        def step(state: TrainState, train):
+        def step(state: TrainState, train, lr):
             self.traces += 1
-            if cfg.resample:
-                key = jax.random.fold_in(minibatch_key, state.step)
-                train = sample_scenarios(key, cfg.n_train, cfg.ranges, dtype=self.dtype)
-                if self.sharding is not None:
-                    train = jax.lax.with_sharding_constraint(train, self.sharding)
-            z, opt_state, J, finite = jax.vmap(one_start, in_axes=(0, 0, None))(
+            train = minibatch(state, train)
+            z, opt_state, J, finite = jax.vmap(one_start, in_axes=(0, 0, None, None))(
+                state.z, state.opt_state, train, lr
+            )
+            return TrainState(z, opt_state, state.step + 1), J, finite
+
+        lbfgs = optax.lbfgs()
+        self.lbfgs = lbfgs
+
+        def lbfgs_start(z, opt_state, scenarios):
+            def value(z_):
+                return loss(z_, scenarios)[0]
+
+            (J, _), g = vg(z, scenarios)
+            updates, new_opt = lbfgs.update(g, opt_state, z, value=J, grad=g, value_fn=value)
+            new_z = optax.apply_updates(z, updates)
+            finite = jnp.isfinite(J) & jnp.all(jnp.isfinite(new_z))
+            keep = lambda a, b: jnp.where(finite, a, b)  # noqa: E731
+            return keep(new_z, z), jax.tree.map(keep, new_opt, opt_state), J, finite
+
+        def lbfgs_step(state: TrainState, train, lr):
+            del lr  # the line search sets the step
+            train = minibatch(state, train)
+            z, opt_state, J, finite = jax.vmap(lbfgs_start, in_axes=(0, 0, None))(
                 state.z, state.opt_state, train
             )
             return TrainState(z, opt_state, state.step + 1), J, finite
@@ -423,8 +580,43 @@ class Tuner:
             J, parts = jax.vmap(loss, in_axes=(0, None))(z, scenarios)
             return J, parts
 
-        self.step = jax.jit(step)
-        self._evaluate = jax.jit(evaluate)
+        self._jitted = {
+            "step": jax.jit(step),
+            "lbfgs": jax.jit(lbfgs_step),
+            "evaluate": jax.jit(evaluate),
+        }
+
+    def _call(self, name: str, *args):
+        """Run ``name`` compiled ahead of time for these arguments' shapes (compiling it the
+        first time, timed into :attr:`compile_s`)."""
+        key = (name, jax.tree.structure(args), tuple(
+            (np.shape(a), jnp.asarray(a).dtype) for a in jax.tree.leaves(args)
+        ))  # fmt: skip
+        fn = self._compiled.get(key)
+        if fn is None:
+            t0 = time.perf_counter()
+            fn = self._jitted[name].lower(*args).compile()
+            self.compile_s += time.perf_counter() - t0
+            self._compiled[key] = fn
+        return fn(*args)
+
+    def compile(self, name: str, *args) -> None:
+        """Compile ``name`` for these arguments without running it."""
+        key = (name, jax.tree.structure(args), tuple(
+            (np.shape(a), jnp.asarray(a).dtype) for a in jax.tree.leaves(args)
+        ))  # fmt: skip
+        if key not in self._compiled:
+            t0 = time.perf_counter()
+            self._compiled[key] = self._jitted[name].lower(*args).compile()
+            self.compile_s += time.perf_counter() - t0
+
+    def step(self, state: TrainState, train, lr=None):
+        """One first-order step of every start; ``lr`` defaults to the configured rate."""
+        lr = jnp.asarray(self.cfg.lr if lr is None else lr, self.dtype)
+        return self._call("step", state, train, self.place(lr))
+
+    def lbfgs_step(self, state: TrainState, train):
+        return self._call("lbfgs", state, train, self.place(jnp.asarray(0.0, self.dtype)))
 
     def place(self, tree):
         """``tree`` replicated on the devices the batch is sharded over (as the step returns
@@ -437,8 +629,8 @@ class Tuner:
         return jax.device_put(tree, NamedSharding(self.sharding.mesh, PartitionSpec()))
 
     def evaluate(self, z, scenarios):
-        """Objective and parts of the starts ``z`` (K, 8) on ``scenarios``."""
-        return self._evaluate(self.place(z), scenarios)
+        """Objective and parts of the parameter blocks ``z`` (S, K, 8) on ``scenarios``."""
+        return self._call("evaluate", self.place(jnp.asarray(z, self.dtype)), scenarios)
 
     def snapshot(self, state: TrainState, best: dict, hist: History) -> None:
         """Remember the last completely finished step (for an interrupt)."""
@@ -447,17 +639,145 @@ class Tuner:
     def restore(self) -> tuple[TrainState, dict, History]:
         return self._snap
 
-    def init_state(self) -> TrainState:
+    def init_state(self, theta: np.ndarray | None = None, method: str = "gradient") -> TrainState:
+        """The starts: ``theta`` (default: the configured start, ``(K, 8)``), and for
+        ``restarts > 1`` perturbed copies of it."""
         cfg = self.cfg
-        z0 = from_gains(np.asarray(cfg.init), cfg.bounds)
+        z0 = from_gains(cfg.init_theta if theta is None else np.asarray(theta), cfg.bounds)
         rng = np.random.default_rng(cfg.seed)
         z = np.stack(
             [z0]
-            + [z0 + cfg.restart_scale * rng.standard_normal(8) for _ in range(cfg.restarts - 1)]
+            + [
+                z0 + cfg.restart_scale * rng.standard_normal(z0.shape)
+                for _ in range(cfg.restarts - 1)
+            ]
         )
         z = jnp.asarray(z, self.dtype)
-        opt_state = jax.vmap(self.opt.init)(z)
+        opt = self.lbfgs if method == "lbfgs" else self.opt
+        opt_state = jax.vmap(opt.init)(z)
         return self.place(TrainState(z=z, opt_state=opt_state, step=jnp.asarray(0, jnp.int32)))
+
+
+# --- methods: one unit of work at a time ------------------------------------------------
+
+
+class GradientMethod:
+    """First-order steps (``method="gradient"``) or L-BFGS iterations (``"lbfgs"``)."""
+
+    def __init__(self, tuner: Tuner, lbfgs: bool = False, state: TrainState | None = None):
+        self.lbfgs = lbfgs
+        self.state = (
+            state
+            if state is not None
+            else tuner.init_state(method="lbfgs" if lbfgs else "gradient")
+        )
+
+    def prepare(self, tuner: Tuner) -> None:
+        lr = tuner.place(jnp.asarray(0.0, tuner.dtype))
+        tuner.compile("lbfgs" if self.lbfgs else "step", self.state, tuner.train, lr)
+
+    def advance(self, tuner: Tuner, progress: float) -> tuple[float, bool]:
+        if self.lbfgs:
+            self.state, J, finite = tuner.lbfgs_step(self.state, tuner.train)
+        else:
+            self.state, J, finite = tuner.step(self.state, tuner.train, lr_at(tuner.cfg, progress))
+        return float(np.min(np.asarray(J))), bool(np.all(np.asarray(finite)))
+
+    def candidates(self) -> jax.Array:
+        return self.state.z
+
+
+def cmaes_population(dim: int) -> int:
+    """The default CMA-ES population, ``4 + ⌊3 ln d⌋``."""
+    return 4 + int(3 * math.log(dim))
+
+
+class CMAESMethod:
+    """CMA-ES over ``z`` (``cmaes.CMA``): one generation per unit, the population evaluated as
+    one batch through the vmapped objective."""
+
+    def __init__(self, tuner: Tuner, theta: np.ndarray | None = None, knots: int | None = None):
+        try:
+            from cmaes import CMA
+        except ImportError:
+            raise TuneError(
+                "the cmaes and hybrid methods need the 'cmaes' package: "
+                "pip install 'bsmc_jax[cmaes]'"
+            ) from None
+        cfg = tuner.cfg
+        theta = cfg.init_theta if theta is None else np.asarray(theta)
+        self.shape = theta.shape if knots is None else (knots, 8)
+        z0 = from_gains(theta[: self.shape[0]], cfg.bounds)
+        dim = int(np.prod(self.shape))
+        self.es = CMA(
+            mean=z0.ravel().astype(np.float64),
+            sigma=cfg.sigma0,
+            seed=cfg.seed,
+            population_size=cfg.popsize or cmaes_population(dim),
+        )
+        self.best = (math.inf, z0)
+
+    def prepare(self, tuner: Tuner) -> None:
+        pop = np.zeros((self.es.population_size, *self.shape))
+        tuner.compile("evaluate", tuner.place(jnp.asarray(pop, tuner.dtype)), tuner.train)
+        tuner.compile("evaluate", tuner.place(jnp.asarray(pop[:1], tuner.dtype)), tuner.val)
+
+    def advance(self, tuner: Tuner, progress: float) -> tuple[float, bool]:
+        del progress
+        xs = np.stack([self.es.ask() for _ in range(self.es.population_size)])
+        J, _ = tuner.evaluate(xs.reshape(-1, *self.shape), tuner.train)
+        J = np.asarray(J, np.float64)
+        # A non-finite cost ranks last; CMA-ES itself needs finite values.
+        ranked = np.where(np.isfinite(J), J, np.finfo(np.float64).max / 4)
+        self.es.tell(list(zip(xs, ranked, strict=True)))
+        k = int(np.argmin(ranked))
+        if ranked[k] < self.best[0]:
+            self.best = (float(ranked[k]), xs[k].reshape(self.shape))
+        return float(np.min(ranked)), True
+
+    def candidates(self) -> np.ndarray:
+        """The distribution's mean, as the one candidate to validate."""
+        return np.asarray(self.es.mean).reshape(1, *self.shape)
+
+
+class HybridMethod:
+    """CMA-ES on constant gains for the first :data:`HYBRID_CMAES_FRACTION` of the run, then
+    the gradient method on the ``K``-knot schedule, started from CMA-ES's mean at every knot."""
+
+    def __init__(self, tuner: Tuner):
+        self.tuner = tuner
+        self.cmaes = CMAESMethod(tuner, knots=1)
+        self.grad: GradientMethod | None = None
+
+    def prepare(self, tuner: Tuner) -> None:
+        self.cmaes.prepare(tuner)
+        GradientMethod(tuner).prepare(tuner)
+
+    def advance(self, tuner: Tuner, progress: float) -> tuple[float, bool]:
+        if progress < HYBRID_CMAES_FRACTION:
+            return self.cmaes.advance(tuner, progress)
+        if self.grad is None:
+            z = np.broadcast_to(self.cmaes.candidates()[0], (tuner.cfg.knots, 8))
+            theta = np.asarray(to_gains(jnp.asarray(z), tuner.cfg.bounds))
+            self.grad = GradientMethod(tuner, state=tuner.init_state(theta))
+        p = (progress - HYBRID_CMAES_FRACTION) / (1.0 - HYBRID_CMAES_FRACTION)
+        return self.grad.advance(tuner, p)
+
+    def candidates(self):
+        if self.grad is None:
+            return np.broadcast_to(self.cmaes.candidates(), (1, self.tuner.cfg.knots, 8))
+        return self.grad.candidates()
+
+
+def make_method(tuner: Tuner, state: TrainState | None = None):
+    m = tuner.cfg.method
+    if m == "gradient":
+        return GradientMethod(tuner, state=state)
+    if m == "lbfgs":
+        return GradientMethod(tuner, lbfgs=True, state=state)
+    if m == "cmaes":
+        return CMAESMethod(tuner)
+    return HybridMethod(tuner)
 
 
 def tune(
@@ -469,6 +789,7 @@ def tune(
     resume: bool = False,
     on_step: Callable[[int, float, dict | None], None] | None = None,
     tuner: Tuner | None = None,
+    warm_tuner: Tuner | None = None,
 ) -> TuneResult:
     """Run the tuner; returns the gains that scored best on the validation batch.
 
@@ -476,25 +797,36 @@ def tune(
         cfg: the configuration.
         dtype: float64 (default) or float32.
         checkpoint: folder for the tuner state, written atomically every
-            ``checkpoint_every`` steps and at the end.
+            ``checkpoint_every`` steps and at the end (gradient methods, step-counted runs).
         resume: continue from the state in ``checkpoint`` (same configuration required);
             the result equals that of an uninterrupted run.
-        on_step: called after each step with ``(step, train cost, validation or None)``.
+        on_step: called after each unit with ``(unit, train cost, validation or None)``.
         tuner: a prepared :class:`Tuner` for ``cfg`` (to reuse its compiled functions).
+        warm_tuner: a prepared :class:`Tuner` for the warm start's short horizon.
     """
+    if (checkpoint is not None or resume) and (
+        cfg.method not in ("gradient", "lbfgs") or cfg.budget is not None
+    ):
+        raise TuneError(
+            "checkpoints and --resume work for the gradient and lbfgs methods counted in "
+            "steps, not with --budget or CMA-ES"
+        )
     tuner = tuner or Tuner(cfg, dtype)
+    if cfg.warm_T is not None and warm_tuner is None:
+        warm_tuner = Tuner(dataclasses.replace(cfg, T=cfg.warm_T, warm_T=None), dtype)
     ck = Path(checkpoint) if checkpoint is not None else None
-    state = tuner.init_state()
-    best = {"cost": math.inf, "z": np.asarray(state.z[0]), "step": 0, "since": 0}
-    hist = History([], [], [], [], [])
+    method = make_method(tuner)
+    start = method.candidates()
+    best = {"cost": math.inf, "z": np.asarray(start[0]), "step": 0, "since": 0}
+    hist = History([], [], [], [], [], [])
     if resume:
         if ck is None:
             raise TuneError("--resume needs --checkpoint DIR")
-        state, best, hist = load_checkpoint(ck, cfg, state)
-        state = tuner.place(state)
+        state, best, hist = load_checkpoint(ck, cfg, method.state)
+        method.state = tuner.place(state)
 
-    def validate(state: TrainState, step: int) -> dict:
-        J, parts = tuner.evaluate(state.z, tuner.val)
+    def validate(z, step: int) -> dict:
+        J, parts = tuner.evaluate(z, tuner.val)
         J = np.asarray(J)
         k = int(np.nanargmin(np.where(np.isfinite(J), J, np.inf))) if np.any(np.isfinite(J)) else 0
         means = []
@@ -506,16 +838,22 @@ def tune(
         hist.val_cost.append(v["cost"])
         hist.val_settling.append(means)
         if math.isfinite(v["cost"]) and v["cost"] < best["cost"]:
-            best.update(cost=v["cost"], z=np.asarray(state.z[k]), step=step, since=0)
+            best.update(cost=v["cost"], z=np.asarray(z[k]), step=step, since=0)
         else:
             best["since"] += 1
         return v
 
-    if int(state.step) == 0 and not hist.val_step:
-        validate(state, 0)
-    tuner.snapshot(state, best, hist)
+    # Compile everything the run needs before its clock starts.
+    method.prepare(tuner)
+    if warm_tuner is not None:
+        method.prepare(warm_tuner)
+    tuner.compile("evaluate", tuner.place(jnp.asarray(start, tuner.dtype)), tuner.val)
+    if not hist.val_step:
+        validate(start, 0)
+    tuner.snapshot(getattr(method, "state", None), best, hist)
+    tuner.clock = hist.time[-1] if hist.time else 0.0  # a resumed run continues its clock
     try:
-        state = _loop(tuner, state, best, hist, validate, on_step, ck, checkpoint_every)
+        _loop(tuner, warm_tuner, method, best, hist, validate, on_step, ck, checkpoint_every)
     except KeyboardInterrupt:
         # Keep the last step that finished completely (update, validation, history): a
         # later resume then repeats exactly what an uninterrupted run does next.
@@ -523,45 +861,75 @@ def tune(
             save_checkpoint(ck, cfg, *tuner.restore())
         raise
     stopped = tuner.stopped
+    done = len(hist.step)
     if ck is not None:
-        save_checkpoint(ck, cfg, state, best, hist)
+        save_checkpoint(ck, cfg, method.state, best, hist)
     theta = np.asarray(to_gains(jnp.asarray(best["z"], tuner.dtype), cfg.bounds), np.float64)
     return TuneResult(
-        gains=Gains(eta=theta[:4], gamma=theta[4:]),
+        gains=gains_to_numpy(theta, cfg),
         best_step=int(best["step"]),
-        steps_done=int(state.step),
+        steps_done=done,
         history=hist,
         stopped=stopped,
         best_val_cost=float(best["cost"]),
+        compile_s=tuner.compile_s + (warm_tuner.compile_s if warm_tuner else 0.0),
+        tuning_s=tuner.clock,
     )
 
 
-def _loop(tuner, state, best, hist, validate, on_step, ck, checkpoint_every):
+def gains_to_numpy(theta: np.ndarray, cfg: TuneConfig) -> Gains | ScheduledGains:
+    """Gains ``theta`` (``(K, 8)`` or ``(8,)``) as NumPy :class:`Gains` or
+    :class:`ScheduledGains` (for a gains file)."""
+    rows = np.asarray(theta, np.float64).reshape(-1, 8)
+    if rows.shape[0] == 1:
+        return Gains(eta=rows[0, :4].copy(), gamma=rows[0, 4:].copy())
+    return ScheduledGains(
+        variable=cfg.variable,
+        knots=cfg.knot_values,
+        eta=rows[:, :4].copy(),
+        gamma=rows[:, 4:].copy(),
+    )
+
+
+def _loop(tuner, warm_tuner, method, best, hist, validate, on_step, ck, checkpoint_every):
     cfg = tuner.cfg
     tuner.stopped = "finished"
-    while int(state.step) < cfg.steps:
-        state, J, finite = tuner.step(state, tuner.train)
-        step = int(state.step)
-        J = np.asarray(J)
-        if not np.all(np.asarray(finite)):
-            hist.step.append(step)
-            hist.train_cost.append(float(np.min(J)))
+    unit = hist.step[-1] if hist.step else 0
+    while unit < cfg.steps:
+        if cfg.budget is not None:
+            if tuner.clock >= cfg.budget:
+                tuner.stopped = "budget"
+                break
+            progress = tuner.clock / cfg.budget
+        else:
+            progress = unit / cfg.steps
+        t0 = time.perf_counter()
+        warm = warm_tuner is not None and progress < cfg.warm_fraction
+        J, finite = method.advance(warm_tuner if warm else tuner, progress)
+        unit += 1
+        hist.step.append(unit)
+        hist.train_cost.append(J)
+        if not finite:
+            tuner.clock += time.perf_counter() - t0
+            hist.time.append(tuner.clock)
             tuner.stopped = "non-finite objective"
             if on_step:
-                on_step(step, float(np.min(J)), None)
+                on_step(unit, J, None)
             break
-        hist.step.append(step)
-        hist.train_cost.append(float(np.min(J)))
-        v = validate(state, step) if step % cfg.val_every == 0 or step == cfg.steps else None
+        due = unit % cfg.val_every == 0 or unit == cfg.steps
+        v = validate(method.candidates(), unit) if due else None
+        tuner.clock += time.perf_counter() - t0
+        hist.time.append(tuner.clock)
         if on_step:
-            on_step(step, float(np.min(J)), v)
-        if ck is not None and (step % checkpoint_every == 0 or step == cfg.steps):
-            save_checkpoint(ck, cfg, state, best, hist)
-        tuner.snapshot(state, best, hist)
+            on_step(unit, J, v)
+        if ck is not None and (unit % checkpoint_every == 0 or unit == cfg.steps):
+            save_checkpoint(ck, cfg, method.state, best, hist)
+        tuner.snapshot(getattr(method, "state", None), best, hist)
         if v is not None and cfg.patience and best["since"] >= cfg.patience:
             tuner.stopped = "early stop"
             break
-    return state
+    if hist.val_step[-1] != unit and tuner.stopped in ("budget", "finished"):
+        validate(method.candidates(), unit)  # the last iterate is always validated
 
 
 # --- checkpoints ------------------------------------------------------------------------

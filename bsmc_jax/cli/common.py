@@ -342,7 +342,6 @@ def setup(args: argparse.Namespace, spec: Any) -> Setup:
     import jax.numpy as jnp
 
     from ..control.bsmc import BSMC
-    from ..control.gains import Gains
 
     dtype = jnp.dtype(args.dtype)
     variant = args.variant or spec.variant
@@ -354,7 +353,7 @@ def setup(args: argparse.Namespace, spec: Any) -> Setup:
 
     plant = jax.tree.map(arr, spec.plant)
     ctrl = BSMC(
-        gains=Gains(eta=arr(spec.gains.eta), gamma=arr(spec.gains.gamma)),
+        gains=jax.tree.map(arr, spec.gains),
         epsilon=arr(epsilon),
         system=plant,
         variant=variant,

@@ -60,9 +60,10 @@ class Run(NamedTuple):
 
 def controllers(names, tuned_spec=None) -> dict[str, tuple[Any, float]]:
     """``name -> (controller, u_max)`` in float64-ready form (arrays follow the state)."""
+    import jax
+
     from ..control.baselines import LQR, SMC
     from ..control.bsmc import BSMC
-    from ..control.gains import Gains
 
     out = {}
     for name in names:
@@ -72,7 +73,7 @@ def controllers(names, tuned_spec=None) -> dict[str, tuple[Any, float]]:
             s = tuned_spec
             out[name] = (
                 BSMC(
-                    gains=Gains(eta=np.asarray(s.gains.eta), gamma=np.asarray(s.gains.gamma)),
+                    gains=jax.tree.map(np.asarray, s.gains),
                     epsilon=s.epsilon,
                     variant=s.variant,
                     switching=s.switching,

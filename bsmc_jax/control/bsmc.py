@@ -13,7 +13,7 @@ from jax.typing import ArrayLike
 
 from ..systems import SYSTEMS, CartPole, System
 from ..systems.base import unstack as _unstack
-from .gains import Gains
+from .gains import Gains, ScheduledGains
 from .generated_laws import LAWS as GENERATED
 
 SWITCHING_KINDS = ("tanh", "sat", "hard")
@@ -69,7 +69,9 @@ class BSMC:
     ``switching`` and ``reference`` are static.
 
     Attributes:
-        gains: ``η1..η4``, ``γ1..γ4``.
+        gains: ``η1..η4``, ``γ1..γ4`` (:class:`Gains`), or gains scheduled on a state
+            (:class:`ScheduledGains`, read at the current state and held constant inside the
+            law's derivatives).
         epsilon: switching boundary-layer width ``ε`` (``tanh``, ``sat``).
         system: the controller's (nominal) model; the default is the cart-pendulum.
         variant: ``"paper"`` (the virtual control ``z1*`` uses the current ``z2``, held
@@ -157,8 +159,12 @@ def bsmc_control(ctrl: BSMC, x: ArrayLike, t: ArrayLike) -> ControlOutput:
     system = ctrl.system
     x = jnp.asarray(x)
     dtype = x.dtype  # the state's precision rules; gains given in float64 follow it
-    eta = jnp.asarray(ctrl.gains.eta, dtype=dtype)
-    gamma = jnp.asarray(ctrl.gains.gamma, dtype=dtype)
+    gains = ctrl.gains
+    if isinstance(gains, ScheduledGains):
+        # A frozen schedule: the gains at this state, constants for the derivatives below.
+        gains = gains.at(x[schedule_index(system, gains)])
+    eta = jnp.asarray(gains.eta, dtype=dtype)
+    gamma = jnp.asarray(gains.gamma, dtype=dtype)
     eps = jnp.asarray(ctrl.epsilon, dtype=dtype)
     yd = ctrl.reference or _zero_reference
     t = jnp.asarray(t, dtype=dtype)
@@ -212,6 +218,16 @@ def bsmc_control(ctrl: BSMC, x: ArrayLike, t: ArrayLike) -> ControlOutput:
     a = system.F2(xi) - dtheta2s_drift
     coeff = system.G2(xi) - dtheta2s_dU
     return _finish(ctrl, system, xi, ok, eta, gamma, eps, (s1, s2, s3, s4), a, coeff)
+
+
+def schedule_index(system: System, gains: ScheduledGains) -> int:
+    """The state index of ``gains.variable`` in ``system`` (``ValueError`` if it has none)."""
+    if gains.variable not in system.state_names:
+        raise ValueError(
+            f"the gains are scheduled on {gains.variable!r}, not a state of {system.name} "
+            f"(states: {', '.join(system.state_names)})"
+        )
+    return system.state_names.index(gains.variable)
 
 
 def generated_law(ctrl: BSMC) -> Callable | None:

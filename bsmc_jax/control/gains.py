@@ -1,10 +1,13 @@
-"""The eight BSMC gains as an immutable pytree."""
+"""The eight BSMC gains as an immutable pytree, constant or scheduled on a state."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import NamedTuple
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
@@ -70,3 +73,104 @@ def validate_gains(eta: object, gamma: object, where: str = "gains") -> Gains:
                 raise ValueError(f"{label} must be >= 0, got {v}")
         out.append(a)
     return Gains(eta=out[0], gamma=out[1])
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class ScheduledGains:
+    """Gains scheduled on the magnitude of one state: piecewise-linear in ``|x_variable|``
+    between ``K`` knots, held at the end values outside them.
+
+    At each evaluation the law reads the gains at the current ``|x_variable|`` and uses them
+    as constants while it differentiates its virtual controls (a *frozen* schedule: the
+    derivatives of the gains along the trajectory are not part of the law). ``K = 1`` is the
+    constant law, bit for bit.
+
+    Attributes:
+        variable: the state the gains follow (static), e.g. ``"theta"``.
+        knots: increasing ``|x_variable|`` values, shape ``(K,)``, in that state's unit.
+        eta: ``η1..η4`` at each knot, shape ``(K, 4)``.
+        gamma: ``γ1..γ4`` at each knot, shape ``(K, 4)``.
+
+    Example:
+        >>> g = ScheduledGains("theta", knots=[0.0, 0.7], eta=[[3.0] * 4, [6.0] * 4],
+        ...                    gamma=[[0.01] * 4, [0.02] * 4])
+    """
+
+    variable: str = dataclasses.field(metadata={"static": True})
+    knots: Array | np.ndarray
+    eta: Array | np.ndarray
+    gamma: Array | np.ndarray
+
+    @property
+    def n_knots(self) -> int:
+        return int(np.shape(self.knots)[0])
+
+    @classmethod
+    def constant(cls, gains: Gains, variable: str, knots) -> ScheduledGains:
+        """The schedule that equals ``gains`` at every one of ``knots``."""
+        k = np.asarray(knots, np.float64)
+        return cls(
+            variable=variable,
+            knots=k,
+            eta=np.tile(np.asarray(gains.eta, np.float64), (k.shape[0], 1)),
+            gamma=np.tile(np.asarray(gains.gamma, np.float64), (k.shape[0], 1)),
+        )
+
+    def at(self, value: Array) -> Gains:
+        """The constant gains at ``|x_variable| = |value|`` (a scalar)."""
+        eta, gamma = jnp.asarray(self.eta), jnp.asarray(self.gamma)
+        if eta.shape[0] == 1:
+            return Gains(eta=eta[0], gamma=gamma[0])
+        w = hat_weights(jnp.abs(value), jnp.asarray(self.knots, eta.dtype))
+        return Gains(eta=w @ eta, gamma=w @ gamma)
+
+
+def hat_weights(v: Array, knots: Array) -> Array:
+    """Weights ``(K,)`` of the piecewise-linear interpolant through ``knots`` at ``v``: two
+    neighbouring weights ``1 − λ`` and ``λ``, the end weight 1 outside the knots; no gather,
+    so it vectorises over a batch."""
+    up = (v - knots[:-1]) / (knots[1:] - knots[:-1])  # (K-1,): 0 at knot j, 1 at knot j+1
+    one = jnp.ones((1,), up.dtype)
+    rising = jnp.concatenate([one, up])
+    falling = jnp.concatenate([1.0 - up, one])
+    return jnp.clip(jnp.minimum(rising, falling), 0.0, 1.0)
+
+
+def validate_schedule(
+    variable: str, knots: object, eta: object, gamma: object, states, where: str = "gains"
+) -> ScheduledGains:
+    """Check a concrete schedule; ``ValueError`` naming the field (knots not increasing or
+    negative, values not finite, ``η ≤ 0``, ``γ < 0``, wrong shapes, unknown variable)."""
+    if variable not in states:
+        raise ValueError(f"{where}.variable must be one of {', '.join(states)}, got {variable!r}")
+    try:
+        k = np.asarray(knots, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{where}.knots must be a list of numbers") from None
+    if k.ndim != 1 or k.shape[0] < 1:
+        raise ValueError(f"{where}.knots must be a non-empty list of numbers")
+    if not np.all(np.isfinite(k)):
+        raise ValueError(f"{where}.knots are not all finite")
+    if np.any(k < 0):
+        raise ValueError(f"{where}.knots must be >= 0 (they are values of |{variable}|)")
+    if np.any(np.diff(k) <= 0):
+        j = int(np.argmax(np.diff(k) <= 0))
+        raise ValueError(
+            f"{where}.knots must be increasing: knot {j + 1} = {k[j + 1]:g} after {k[j]:g}"
+        )
+    rows = []
+    for name, values in (("eta", eta), ("gamma", gamma)):
+        try:
+            a = np.asarray(values, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ValueError(f"{where}.{name} must be one list of 4 numbers per knot") from None
+        if a.shape != (k.shape[0], 4):
+            raise ValueError(
+                f"{where}.{name} must have one list of 4 numbers per knot "
+                f"({k.shape[0]} × 4), got shape {a.shape}"
+            )
+        rows.append(a)
+    for j in range(k.shape[0]):
+        validate_gains(rows[0][j], rows[1][j], where=f"{where}[knot {j}]")
+    return ScheduledGains(variable=variable, knots=k, eta=rows[0], gamma=rows[1])

@@ -1,7 +1,9 @@
 """The JSON gains file: validated loading and atomic writing.
 
-Schema ``bsmc-gains/2`` names its ``"system"`` and carries that system's ``plant`` block;
-``bsmc-gains/1`` files (which have neither field) load as the cart-pendulum.
+Schema ``bsmc-gains/2`` names its ``"system"`` and carries that system's ``plant`` block; its
+``gains`` are constant (``eta``, ``gamma``: 4 numbers each) or scheduled (``variable``,
+``knots`` and one list of 4 numbers per knot in ``eta`` and ``gamma``). ``bsmc-gains/1``
+files (constant gains, neither ``system`` nor ``plant`` names) load as the cart-pendulum.
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from ..control.bsmc import SWITCHING_KINDS, VARIANTS
-from ..control.gains import Gains, validate_gains
+from ..control.gains import Gains, ScheduledGains, validate_gains, validate_schedule
 from ..systems import SYSTEMS, CartPole, System, system_class
 from .files import atomic_write_bytes, read_json
 
@@ -36,7 +38,8 @@ class GainsFile:
     """Contents of a gains file.
 
     Attributes:
-        gains: the eight gains.
+        gains: the eight gains, constant (:class:`Gains`) or scheduled on a state
+            (:class:`ScheduledGains`).
         variant: ``"paper"`` or ``"exact"``.
         switching: ``"tanh"``, ``"sat"`` or ``"hard"``.
         epsilon: switching boundary-layer width ``ε``.
@@ -48,7 +51,7 @@ class GainsFile:
         provenance: how the file was made (free-form).
     """
 
-    gains: Gains = dataclasses.field(default_factory=Gains)
+    gains: Gains | ScheduledGains = dataclasses.field(default_factory=Gains)
     variant: str = "paper"
     switching: str = "tanh"
     epsilon: float = 0.01
@@ -73,10 +76,7 @@ class GainsFile:
         return {
             "schema": SCHEMA,
             "system": self.plant.name,
-            "gains": {
-                "eta": [float(v) for v in np.asarray(self.gains.eta)],
-                "gamma": [float(v) for v in np.asarray(self.gains.gamma)],
-            },
+            "gains": gains_to_json(self.gains),
             "controller": {
                 "variant": self.variant,
                 "switching": self.switching,
@@ -88,6 +88,21 @@ class GainsFile:
             "metrics": _json_safe(self.metrics),
             "provenance": _json_safe(self.provenance),
         }
+
+
+def gains_to_json(gains: Gains | ScheduledGains) -> dict[str, Any]:
+    """The ``gains`` section of a gains file."""
+    if isinstance(gains, ScheduledGains):
+        return {
+            "variable": gains.variable,
+            "knots": np.asarray(gains.knots, np.float64).tolist(),
+            "eta": np.asarray(gains.eta, np.float64).tolist(),
+            "gamma": np.asarray(gains.gamma, np.float64).tolist(),
+        }
+    return {
+        "eta": [float(v) for v in np.asarray(gains.eta)],
+        "gamma": [float(v) for v in np.asarray(gains.gamma)],
+    }
 
 
 def _json_safe(value: Any) -> Any:
@@ -131,6 +146,15 @@ def _number(value: Any, field: str, err, positive: bool = True) -> float:
     return v
 
 
+def _numbers(value: Any, depth: int) -> bool:
+    """``value`` is a list of numbers (``depth`` 1) or a list of such lists (2)."""
+    if not isinstance(value, list):
+        return False
+    if depth == 1:
+        return all(not isinstance(v, bool) and isinstance(v, int | float) for v in value)
+    return all(_numbers(v, 1) for v in value)
+
+
 def parse_gains_json(doc: Any, source: str = "gains file") -> GainsFile:
     """Validate a decoded gains document and return its contents.
 
@@ -161,17 +185,33 @@ def parse_gains_json(doc: Any, source: str = "gains file") -> GainsFile:
             raise err(f"field 'system' must be one of {', '.join(SYSTEMS)}, got {doc['system']!r}")
         cls = system_class(doc["system"])
 
-    g = _section(doc, "gains", ("eta", "gamma"), err)
-    for name in ("eta", "gamma"):
-        vals = g[name]
-        if not isinstance(vals, list) or any(
-            isinstance(v, bool) or not isinstance(v, int | float) for v in vals
-        ):
-            raise err(f"field 'gains.{name}' must be a list of 4 numbers")
-    try:
-        gains = validate_gains(g["eta"], g["gamma"], where="gains")
-    except ValueError as e:
-        raise err(f"field {e}") from None
+    g = _section(doc, "gains", ("eta", "gamma"), err, ("variable", "knots"))
+    if "knots" in g or "variable" in g:
+        if doc["schema"] == SCHEMA_V1:
+            raise err(f"scheduled gains need schema {SCHEMA!r}")
+        for k in ("variable", "knots"):
+            if k not in g:
+                raise err(f"missing field 'gains.{k}' (scheduled gains need variable and knots)")
+        if not isinstance(g["variable"], str):
+            raise err(f"field 'gains.variable' must be a state name, got {g['variable']!r}")
+        for name in ("knots", "eta", "gamma"):
+            if not _numbers(g[name], depth=1 if name == "knots" else 2):
+                what = "a list of numbers" if name == "knots" else "one list of 4 numbers per knot"
+                raise err(f"field 'gains.{name}' must be {what}")
+        try:
+            gains = validate_schedule(
+                g["variable"], g["knots"], g["eta"], g["gamma"], cls.state_names, where="gains"
+            )
+        except ValueError as e:
+            raise err(f"field {e}") from None
+    else:
+        for name in ("eta", "gamma"):
+            if not _numbers(g[name], depth=1):
+                raise err(f"field 'gains.{name}' must be a list of 4 numbers")
+        try:
+            gains = validate_gains(g["eta"], g["gamma"], where="gains")
+        except ValueError as e:
+            raise err(f"field {e}") from None
 
     c = _section(doc, "controller", ("variant", "switching", "epsilon"), err, ("u_max",))
     if c["variant"] not in VARIANTS:

@@ -118,6 +118,8 @@ class System(abc.ABC):
             disturbance force (names as in ``ScenarioRanges``).
         lqr_q, lqr_r: default LQR weights (state and input).
         tune_u_max: actuator limit ``bsmc tune`` assumes by default [input unit].
+        schedule_variable: the state scheduled gains follow by default (the unactuated
+            coordinate), and ``schedule_span`` the largest ``|x|`` its knots reach by default.
     """
 
     name: ClassVar[str]
@@ -142,6 +144,8 @@ class System(abc.ABC):
     lqr_q: ClassVar[tuple[float, ...]]
     lqr_r: ClassVar[float] = 1.0
     tune_u_max: ClassVar[float] = 30.0
+    schedule_variable: ClassVar[str]
+    schedule_span: ClassVar[float]
 
     params: Any
 

@@ -169,6 +169,8 @@ class CartPole(TanProduct, System):
     }
     default_eta = TABLE1_ETA
     default_gamma = TABLE1_GAMMA
+    schedule_variable = "theta"
+    schedule_span = 0.7  # rad: past the sampled |θ0| ≤ 0.6
     ranges = {
         "p0": (-0.5, 0.5),
         "p_dot0": (-0.2, 0.2),

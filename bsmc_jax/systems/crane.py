@@ -150,6 +150,8 @@ class Crane(TanProduct, System):
     default_eta = CRANE_ETA
     default_gamma = CRANE_GAMMA
     default_variant = "exact"
+    schedule_variable = "phi"
+    schedule_span = 0.35  # rad: past the sampled |φ0| ≤ 0.3
     ranges = {
         "p0": (-1.5, 1.5),
         "p_dot0": (-0.2, 0.2),

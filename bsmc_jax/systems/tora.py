@@ -157,6 +157,8 @@ class Tora(System):
     default_eta = TORA_ETA
     default_gamma = TORA_GAMMA
     default_variant = "exact"
+    schedule_variable = "x"
+    schedule_span = 0.01  # m: twice the sampled |x0| ≤ 5 mm
     ranges = {
         "x0": (-0.005, 0.005),
         "x_dot0": (-0.01, 0.01),

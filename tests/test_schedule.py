@@ -1,0 +1,256 @@
+"""Scheduled gains: the interpolant, K = 1 = constant gains, the frozen schedule, gradients
+against finite differences, the gains file, and the tuner's methods and budget."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from bsmc_jax import (
+    BSMC,
+    Gains,
+    GainsFile,
+    Scenario,
+    ScheduledGains,
+    get_system,
+    load_gains_file,
+    save_gains_file,
+    simulate,
+)
+from bsmc_jax.cli import main
+from bsmc_jax.control.gains import hat_weights
+from tuning.tuner import CMAESMethod, TuneConfig, Tuner, from_gains, make_loss, tune
+
+SYSTEMS = ("cart-pole", "crane", "tora")
+
+
+def _random_states(system, n, rng):
+    """States well inside the domain, scaled to each state's sampling range."""
+    scale = []
+    for name in system.state_names:
+        lo, hi = system.ranges.get(f"{name}0", (-0.1, 0.1))
+        scale.append(max(abs(lo), abs(hi)))
+    return rng.uniform(-1, 1, (n, len(scale))) * np.array(scale)
+
+
+def test_hat_weights_are_numpys_linear_interpolation():
+    rng = np.random.default_rng(0)
+    knots = np.sort(rng.uniform(0, 1, 6))
+    values = rng.standard_normal(6)
+    v = np.concatenate([rng.uniform(-0.2, 1.2, 200), knots])  # inside, outside, on knots
+    got = np.array([hat_weights(jnp.asarray(x), jnp.asarray(knots)) @ values for x in v])
+    np.testing.assert_allclose(got, np.interp(v, knots, values), rtol=0, atol=1e-14)
+
+
+@pytest.mark.parametrize("name", SYSTEMS)
+def test_one_knot_is_the_constant_law_bit_for_bit(name):
+    system = get_system(name)
+    const = BSMC.for_system(system)
+    sched = BSMC.for_system(
+        system, gains=ScheduledGains.constant(const.gains, system.schedule_variable, [0.3])
+    )
+    for x in _random_states(system, 50, np.random.default_rng(1)):
+        a, b = const(jnp.asarray(x), 0.0), sched(jnp.asarray(x), 0.0)
+        for f in ("u", "s", "coeff"):
+            np.testing.assert_array_equal(np.asarray(getattr(a, f)), np.asarray(getattr(b, f)))
+    ta = simulate(const, T=1.0, dt=1e-3)
+    tb = simulate(sched, T=1.0, dt=1e-3)
+    np.testing.assert_array_equal(np.asarray(ta.x), np.asarray(tb.x))
+    np.testing.assert_array_equal(np.asarray(ta.u), np.asarray(tb.u))
+
+
+@pytest.mark.parametrize("name", SYSTEMS)
+def test_the_schedule_is_frozen_the_constant_law_at_the_interpolated_gains(name):
+    """The documented choice: at each state the law is the constant-gain law with the gains
+    read off the schedule there (no derivative of the gains enters the law)."""
+    system = get_system(name)
+    rng = np.random.default_rng(2)
+    i = system.state_names.index(system.schedule_variable)
+    knots = np.array([0.0, 0.4, 1.0]) * system.schedule_span
+    eta = rng.uniform(1.5, 4.0, (3, 4))
+    gamma = rng.uniform(0.0, 0.02, (3, 4))
+    sched = BSMC.for_system(system, gains=ScheduledGains(system.schedule_variable, knots, eta, gamma))
+    for x in _random_states(system, 30, rng):
+        v = abs(x[i])
+        at = Gains(
+            eta=np.array([np.interp(v, knots, eta[:, j]) for j in range(4)]),
+            gamma=np.array([np.interp(v, knots, gamma[:, j]) for j in range(4)]),
+        )
+        want = BSMC.for_system(system, gains=at)(jnp.asarray(x), 0.0)
+        got = sched(jnp.asarray(x), 0.0)
+        np.testing.assert_allclose(float(got.u), float(want.u), rtol=1e-12, atol=1e-12)
+
+
+def test_scheduled_law_gradients_match_central_differences():
+    system = get_system("cart-pole")
+    knots = np.array([0.0, 0.2, 0.45, 0.7])
+    rng = np.random.default_rng(3)
+    eta0, gamma0 = rng.uniform(1.5, 4, (4, 4)), rng.uniform(0.002, 0.02, (4, 4))
+    x = jnp.array([0.1, -0.05, 0.31, 0.2])  # |θ| between knots 1 and 2
+
+    def u_of(eta, gamma, x):
+        ctrl = BSMC.for_system(system, gains=ScheduledGains("theta", knots, eta, gamma))
+        return ctrl(x, 0.0).u
+
+    grads = jax.grad(u_of, argnums=(0, 1, 2))(jnp.asarray(eta0), jnp.asarray(gamma0), x)
+    for k, (arg, g) in enumerate(zip((eta0, gamma0, np.asarray(x)), grads, strict=True)):
+        flat = np.asarray(arg, np.float64).ravel()
+        for j in range(flat.size):
+            h = 1e-6 * max(1.0, abs(flat[j]))
+            args = [np.asarray(eta0), np.asarray(gamma0), np.asarray(x)]
+            plus, minus = flat.copy(), flat.copy()
+            plus[j] += h
+            minus[j] -= h
+            args[k] = plus.reshape(np.shape(arg))
+            up = float(u_of(*map(jnp.asarray, args)))
+            args[k] = minus.reshape(np.shape(arg))
+            down = float(u_of(*map(jnp.asarray, args)))
+            fd = (up - down) / (2 * h)
+            assert float(np.ravel(g)[j]) == pytest.approx(fd, rel=1e-5, abs=1e-6), (k, j)
+
+
+TINY = TuneConfig(n_train=4, n_val=4, T=2.0, dt=0.01, steps=3, val_every=1, knots=3)
+
+
+def test_objective_gradient_in_the_knot_parameters_matches_central_differences():
+    tuner = Tuner(TINY)
+    loss = make_loss(TINY)
+    z = jnp.asarray(from_gains(TINY.init_theta, TINY.bounds))
+    z = z + 0.3 * jnp.asarray(np.random.default_rng(4).standard_normal(z.shape))
+    g = np.asarray(jax.grad(lambda z_: loss(z_, tuner.train)[0])(z))
+    f = jax.jit(lambda z_: loss(z_, tuner.train)[0])
+    assert np.count_nonzero(g) > 8  # more than one knot's gains move the cost
+    for idx in [(0, 0), (1, 2), (2, 5), (1, 7), (0, 4)]:
+        e = np.zeros(z.shape)
+        e[idx] = 1e-5
+        fd = (float(f(z + e)) - float(f(z - e))) / 2e-5
+        assert g[idx] == pytest.approx(fd, rel=2e-4, abs=1e-7), idx
+
+
+def test_scheduled_gains_file_round_trip_and_schema_1_still_loads(tmp_path):
+    sys_ = get_system("crane")
+    g = ScheduledGains("phi", np.array([0.0, 0.1, 0.35]), np.full((3, 4), 2.0), np.full((3, 4), 0.01))
+    save_gains_file(tmp_path / "g.json", GainsFile.for_system(sys_, gains=g))
+    back = load_gains_file(tmp_path / "g.json")
+    assert isinstance(back.gains, ScheduledGains) and back.gains.variable == "phi"
+    np.testing.assert_array_equal(back.gains.knots, g.knots)
+    np.testing.assert_array_equal(back.gains.eta, g.eta)
+    np.testing.assert_array_equal(back.gains.gamma, g.gamma)
+    v1 = {
+        "schema": "bsmc-gains/1",
+        "gains": {"eta": [1.0, 2.0, 3.0, 4.0], "gamma": [0.0, 0.01, 0.0, 0.01]},
+        "controller": {"variant": "paper", "switching": "tanh", "epsilon": 0.01},
+        "plant": GainsFile().to_json()["plant"],
+    }
+    (tmp_path / "v1.json").write_text(json.dumps(v1))
+    old = load_gains_file(tmp_path / "v1.json")
+    assert isinstance(old.gains, Gains) and old.system == "cart-pole"
+
+
+def _scheduled_doc():
+    doc = GainsFile().to_json()
+    doc["gains"] = {
+        "variable": "theta",
+        "knots": [0.0, 0.35, 0.7],
+        "eta": [[2.0] * 4] * 3,
+        "gamma": [[0.01] * 4] * 3,
+    }
+    return doc
+
+
+@pytest.mark.parametrize(
+    "mutate, message",
+    [
+        (lambda g: g.update(knots=[0.0, 0.7, 0.35]), "knots must be increasing"),
+        (lambda g: g.update(knots=[0.0, 0.35, 0.35]), "knots must be increasing"),
+        (lambda g: g.update(knots=[-0.1, 0.35, 0.7]), "knots must be >= 0"),
+        (lambda g: g["eta"].__setitem__(1, [2.0, -1.0, 2.0, 2.0]), "must be > 0"),
+        (lambda g: g["gamma"].__setitem__(2, [0.0, 0.0, -0.1, 0.0]), "must be >= 0"),
+        (lambda g: g["eta"].__setitem__(0, [2.0, 1e999, 2.0, 2.0]), "not finite"),
+        (lambda g: g.update(eta=[[2.0] * 4] * 2), "one list of 4 numbers per knot"),
+        (lambda g: g.update(variable="omega"), "variable must be one of"),
+        (lambda g: g.pop("variable"), "missing field 'gains.variable'"),
+    ],
+)
+def test_bad_schedule_files_are_one_line_status_2_nothing_written(
+    mutate, message, tmp_path, capsys, monkeypatch
+):
+    monkeypatch.chdir(tmp_path)
+    doc = _scheduled_doc()
+    mutate(doc["gains"])
+    (tmp_path / "g.json").write_text(json.dumps(doc).replace("Infinity", "1e999"))
+    before = sorted(p.name for p in tmp_path.iterdir())
+    for argv in (["simulate", "--gains", "g.json", "--T", "0.1"],
+                 ["batch", "--gains", "g.json", "--n", "2", "--T", "0.1"]):  # fmt: skip
+        assert main(argv) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and message in err, err
+    assert sorted(p.name for p in tmp_path.iterdir()) == before
+
+
+class _Quadratic:
+    """A stand-in for the tuner's batched objective with a known minimum ``z*``."""
+
+    def __init__(self, cfg, z_star):
+        self.cfg, self.z_star = cfg, z_star
+        self.dtype = jnp.float64
+        self.train = self.val = None
+
+    def compile(self, *args):
+        pass
+
+    def place(self, x):
+        return x
+
+    def evaluate(self, z, scenarios):
+        z = np.asarray(z)
+        return np.sum((z - self.z_star) ** 2, axis=(1, 2)), None
+
+
+def test_cmaes_through_the_tuner_finds_a_known_optimum():
+    pytest.importorskip("cmaes", reason="CMA-ES needs the cmaes extra")
+    cfg = dataclasses.replace(TINY, knots=2, method="cmaes")
+    z_star = np.random.default_rng(5).uniform(-1.5, 1.5, (2, 8))
+    fake = _Quadratic(cfg, z_star)
+    m = CMAESMethod(fake)
+    for _ in range(300):
+        m.advance(fake, 0.0)
+    np.testing.assert_allclose(m.candidates()[0], z_star, atol=1e-3)
+
+
+@pytest.mark.slow
+def test_the_budget_is_respected_within_one_step():
+    cfg = dataclasses.replace(TINY, budget=1.5, steps=10**9, val_every=2)
+    res = tune(cfg)
+    assert res.stopped == "budget"
+    unit = np.diff([0.0, *res.history.time])
+    assert res.tuning_s >= cfg.budget
+    assert res.tuning_s <= cfg.budget + unit.max() + 1e-9
+    assert res.compile_s > 0 and math.isfinite(res.best_val_cost)
+    assert isinstance(res.gains, ScheduledGains) and res.gains.eta.shape == (3, 4)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("method", ["lbfgs", "cmaes", "hybrid"])
+def test_every_method_runs_and_keeps_the_best_validated_gains(method):
+    if method in ("cmaes", "hybrid"):
+        pytest.importorskip("cmaes", reason="CMA-ES needs the cmaes extra")
+    cfg = dataclasses.replace(TINY, method=method, steps=4)
+    res = tune(cfg)
+    assert res.steps_done == 4 and res.best_val_cost == min(res.history.val_cost)
+    assert res.best_val_cost <= res.history.val_cost[0]
+
+
+def test_scheduled_controller_runs_in_a_batch_scenario():
+    """A scheduled controller simulates like a constant one (and jit/vmap see a pytree)."""
+    system = get_system("cart-pole")
+    g = ScheduledGains.constant(Gains(), "theta", [0.0, 0.7])
+    traj = simulate(BSMC.for_system(system, gains=g), Scenario.default_for(system), T=0.5)
+    ref = simulate(BSMC.for_system(system, gains=Gains()), Scenario.default_for(system), T=0.5)
+    np.testing.assert_allclose(np.asarray(traj.x), np.asarray(ref.x), rtol=0, atol=1e-13)
