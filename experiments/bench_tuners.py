@@ -95,9 +95,21 @@ def run_case(system: str, seed: int, knots: int, args) -> dict:
         lr=args.lr if knots == 1 else args.lr_scheduled,
         budget=args.budget,
         steps=10**9,
+        smooth=args.smooth if knots > 1 else 0.0,
     )
+    if args.aggregate != "mean":
+        alpha = float(args.aggregate.split(":")[1])
+        base = dataclasses.replace(
+            base, objective=dataclasses.replace(base.objective, aggregate="cvar", alpha=alpha)
+        )
     tuner = Tuner(base)
-    test_cfg = dataclasses.replace(base, n_val=args.test, seed=1000 + seed)
+    # The test batch is always scored with the mean objective, whatever was tuned for.
+    test_cfg = dataclasses.replace(
+        base,
+        n_val=args.test,
+        seed=1000 + seed,
+        objective=dataclasses.replace(base.objective, aggregate="mean"),
+    )
     tester = Tuner(test_cfg)  # its validation batch is the test batch
     pop = cmaes_population(8 * knots)
     methods = {
@@ -137,7 +149,13 @@ def run_case(system: str, seed: int, knots: int, args) -> dict:
                 validate(name, m)
             clock[name] += time.perf_counter() - t
             trace[name].append((clock[name], best[name][0]))
-    out = {"system": system, "seed": seed, "knots": knots, "compile_s": compile_s}
+    out = {
+        "system": system,
+        "seed": seed,
+        "knots": knots,
+        "compile_s": compile_s,
+        "aggregate": args.aggregate,
+    }
     for name in methods:
         validate(name, methods[name])  # the last iterate too (not timed)
         z = best[name][1]
@@ -179,6 +197,12 @@ def main() -> None:
     ap.add_argument("--lr", type=float, default=0.03, help="Adam rate, constant gains")
     ap.add_argument("--lr-scheduled", type=float, default=0.1, help="Adam rate, K > 1")
     ap.add_argument("--val-every", type=int, default=5)
+    ap.add_argument("--smooth", type=float, default=0.0, help="roughness weight, K > 1")
+    ap.add_argument(
+        "--aggregate",
+        default="mean",
+        help="objective aggregation while tuning (mean or cvar:ALPHA); the test cost is the mean",
+    )
     ap.add_argument("--json")
     ap.add_argument("--plot")
     args = ap.parse_args()
@@ -198,7 +222,10 @@ def main() -> None:
             r = run_case(args.system, seed, k, args)
             results.append(r)
             row = ", ".join(
-                f"{m} {r[m]['test_cost']:.4f} ({r[m]['units']} u)" for m in args.methods
+                f"{m} {r[m]['test_cost']:.4f} ({r[m]['units']} u, p95 "
+                + "/".join(f"{v:.2f}" for v in r[m]["test_settling_p95"] if v is not None)
+                + " s)"
+                for m in args.methods
             )
             print(
                 f"seed {seed} K {k:>2}: start {r['start_test_cost']:.4f}; {row}; "

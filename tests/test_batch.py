@@ -1,4 +1,4 @@
-"""Batches (SPEC §4–§6): sampler, streaming metrics, vmap vs single runs, sharding, divergence."""
+"""Batches: sampler, streaming metrics, vmap vs single runs, sharding, divergence."""
 
 import dataclasses
 import json

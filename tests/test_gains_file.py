@@ -1,4 +1,4 @@
-"""Gains file (SPEC §8): round trip, validation messages, atomic write."""
+"""Gains file: round trip, validation messages, atomic write."""
 
 import json
 import math

@@ -1,4 +1,4 @@
-"""Gradients of a trajectory cost with respect to all eight gains (SPEC §9) against central
+"""Gradients of a trajectory cost with respect to all eight gains against central
 finite differences in float64. A `stop_gradient` used to freeze θ2 would fail this test."""
 
 import jax

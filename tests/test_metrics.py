@@ -1,4 +1,4 @@
-"""Response metrics (SPEC §6): the step-response identity against python-control, and
+"""Response metrics: the step-response identity against python-control, and
 hand-checkable signals for the other branches."""
 
 import control

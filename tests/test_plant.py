@@ -1,4 +1,4 @@
-"""Plant (SPEC §1): symbolic Lagrangian derivation and energy conservation."""
+"""Plant: symbolic Lagrangian derivation and energy conservation."""
 
 import jax
 import jax.numpy as jnp

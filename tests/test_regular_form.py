@@ -1,4 +1,4 @@
-"""Regular form (SPEC §2): round trip, and ÿ independent of u."""
+"""Regular form: round trip, and ÿ independent of u."""
 
 import jax
 import jax.numpy as jnp
@@ -69,7 +69,7 @@ def test_paper_sign_typo_would_break_the_regular_form():
 
 
 def test_deltas_enter_the_regular_form_as_specified():
-    """δ2 adds to ẏ2 and δ4 to θ̇2 (SPEC §4), through the physical plant's p̈, θ̈."""
+    """δ2 adds to ẏ2 and δ4 to θ̇2, through the physical plant's p̈, θ̈."""
     params = CartPoleParams()
     rf = CartPole(params)
     for x in STATES[:20]:

@@ -254,3 +254,23 @@ def test_scheduled_controller_runs_in_a_batch_scenario():
     traj = simulate(BSMC.for_system(system, gains=g), Scenario.default_for(system), T=0.5)
     ref = simulate(BSMC.for_system(system, gains=Gains()), Scenario.default_for(system), T=0.5)
     np.testing.assert_allclose(np.asarray(traj.x), np.asarray(ref.x), rtol=0, atol=1e-13)
+
+
+@pytest.mark.slow
+def test_a_warm_start_tunes_on_the_short_horizon_for_its_share_only():
+    cfg = dataclasses.replace(TINY, warm_T=1.0, warm_fraction=0.5, steps=4, knots=1)
+    tuner, warm = Tuner(cfg), Tuner(dataclasses.replace(cfg, T=1.0, warm_T=None))
+    seen = []
+    for t in (tuner, warm):
+        step = t.step
+
+        def spy(state, train, lr=None, _t=t, _step=step):
+            seen.append(_t is warm)
+            return _step(state, train, lr)
+
+        t.step = spy
+    res = tune(cfg, tuner=tuner, warm_tuner=warm)
+    assert seen == [True, True, False, False]  # half the steps short, the rest full length
+    assert res.steps_done == 4
+    with pytest.raises(Exception, match="at least 30 %"):
+        dataclasses.replace(cfg, warm_fraction=0.8)

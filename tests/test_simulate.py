@@ -1,4 +1,4 @@
-"""Simulator (SPEC §5): divergence handling, flags, decimation, dtype, vmap."""
+"""Simulator: divergence handling, flags, decimation, dtype, vmap."""
 
 import subprocess
 import sys

@@ -127,6 +127,13 @@ def add_parser(sub, S) -> None:
         f"1 = constant gains ({d.knots})",
     )
     o.add_argument(
+        "--smooth",
+        type=cli.finite("--smooth"),
+        default=None,
+        help="weight of the schedule's knot-to-knot roughness in the gradient methods' cost "
+        "(default 0)",
+    )
+    o.add_argument(
         "--budget",
         type=cli.finite("--budget"),
         metavar="SECONDS",
@@ -518,6 +525,7 @@ def run(args: argparse.Namespace, S) -> int:
             budget=args.budget,
             popsize=args.popsize,
             warm_T=args.warm_start,
+            smooth=args.smooth if args.smooth is not None else 0.0,
             schedule_variable=getattr(spec.gains, "variable", None),
             lr=args.lr,
             optimizer=args.optimizer,

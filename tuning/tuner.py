@@ -185,6 +185,7 @@ class TuneConfig:
     sigma0: float = 0.5  # CMA-ES initial step, in z
     warm_T: float | None = None  # short horizon of a warm start; None: none
     warm_fraction: float = 0.5  # share of the run on the short horizon (at most 0.7)
+    smooth: float = 0.0  # weight of the schedule's roughness in the gradient methods' cost
 
     @classmethod
     def for_system(cls, system: str, **kwargs) -> TuneConfig:
@@ -265,7 +266,7 @@ class TuneConfig:
             )
         if self.schedule not in SCHEDULES:
             raise TuneError(f"unknown schedule {self.schedule!r}; expected {SCHEDULES}")
-        for name in ("lr", "clip", "epsilon", "restart_scale"):
+        for name in ("lr", "clip", "epsilon", "restart_scale", "smooth"):
             v = getattr(self, name)
             if not math.isfinite(v) or v < 0 or (v == 0 and name in ("lr", "epsilon")):
                 raise TuneError(f"{name} must be a finite number > 0, got {v}")
@@ -421,19 +422,29 @@ def _has_noise(r: ScenarioRanges) -> bool:
     return any(max(abs(a), abs(b)) > 0 for k, (a, b) in r.values.items() if k.startswith("noise_"))
 
 
-def make_loss(cfg: TuneConfig) -> Callable:
-    """``loss(z, scenarios) -> (J, parts)`` in the unconstrained parameters."""
+def make_loss(cfg: TuneConfig, penalised: bool = False) -> Callable:
+    """``loss(z, scenarios) -> (J, parts)`` in the unconstrained parameters; ``penalised``
+    adds the schedule's roughness penalty (what the gradient methods minimise)."""
 
     def loss(z, scenarios):
         parts = batch_parts(to_gains(z, cfg.bounds), scenarios, cfg)
-        return aggregate(parts.cost, parts.diverged, cfg.objective), parts
+        J = aggregate(parts.cost, parts.diverged, cfg.objective)
+        if penalised and cfg.smooth > 0 and z.ndim == 2 and z.shape[0] > 1:
+            J = J + cfg.smooth * roughness(z)
+        return J, parts
 
     return loss
 
 
+def roughness(z: jax.Array) -> jax.Array:
+    """``Σ_k |z_{k+1} − z_k|² / (K − 1)`` summed over the eight gains: how much a schedule
+    changes from knot to knot, in the reparameterised (scale-free) coordinates."""
+    return jnp.sum(jnp.diff(z, axis=0) ** 2) / (z.shape[0] - 1)
+
+
 def value_and_grad(cfg: TuneConfig) -> Callable:
     """``f(z, scenarios) -> ((J, parts), dJ/dz)`` in the configured gradient mode."""
-    loss = make_loss(cfg)
+    loss = make_loss(cfg, penalised=True)
     if cfg.grad == "rev":
         return jax.value_and_grad(loss, has_aux=True)
 
@@ -557,9 +568,11 @@ class Tuner:
         lbfgs = optax.lbfgs()
         self.lbfgs = lbfgs
 
+        penalised = make_loss(cfg, penalised=True)
+
         def lbfgs_start(z, opt_state, scenarios):
             def value(z_):
-                return loss(z_, scenarios)[0]
+                return penalised(z_, scenarios)[0]
 
             (J, _), g = vg(z, scenarios)
             updates, new_opt = lbfgs.update(g, opt_state, z, value=J, grad=g, value_fn=value)
