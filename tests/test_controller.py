@@ -130,7 +130,8 @@ def test_paper_variant_freezes_theta2_inside_gamma1_hat_only():
 
 
 def _numpy_plant(x, force, P):
-    """Independent NumPy re-implementation of the model of docs/model_and_law.md (on purpose: not the library's code)."""
+    """Independent NumPy re-implementation of the model (docs/model_and_law.md), on purpose
+    not the library's code."""
     p, pd, th, thd = x
     s, c = np.sin(th), np.cos(th)
     Mt = P["M"] + P["m"]

@@ -75,7 +75,8 @@ def test_the_schedule_is_frozen_the_constant_law_at_the_interpolated_gains(name)
     knots = np.array([0.0, 0.4, 1.0]) * system.schedule_span
     eta = rng.uniform(1.5, 4.0, (3, 4))
     gamma = rng.uniform(0.0, 0.02, (3, 4))
-    sched = BSMC.for_system(system, gains=ScheduledGains(system.schedule_variable, knots, eta, gamma))
+    g = ScheduledGains(system.schedule_variable, knots, eta, gamma)
+    sched = BSMC.for_system(system, gains=g)
     for x in _random_states(system, 30, rng):
         v = abs(x[i])
         at = Gains(
@@ -135,7 +136,8 @@ def test_objective_gradient_in_the_knot_parameters_matches_central_differences()
 
 def test_scheduled_gains_file_round_trip_and_schema_1_still_loads(tmp_path):
     sys_ = get_system("crane")
-    g = ScheduledGains("phi", np.array([0.0, 0.1, 0.35]), np.full((3, 4), 2.0), np.full((3, 4), 0.01))
+    knots = np.array([0.0, 0.1, 0.35])
+    g = ScheduledGains("phi", knots, np.full((3, 4), 2.0), np.full((3, 4), 0.01))
     save_gains_file(tmp_path / "g.json", GainsFile.for_system(sys_, gains=g))
     back = load_gains_file(tmp_path / "g.json")
     assert isinstance(back.gains, ScheduledGains) and back.gains.variable == "phi"
