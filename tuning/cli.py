@@ -40,11 +40,26 @@ def _output_states(S) -> list[str]:
 
 def add_parser(sub, S) -> None:
     """Add the ``tune`` sub-command for system class ``S`` to ``bsmc``'s sub-parsers."""
-    from .tuner import METHODS, OPTIMIZERS, SCHEDULES, TuneConfig
+    import types
 
-    d = TuneConfig.for_system(S.name)
+    from .defaults import BOUNDS_HIGH, BOUNDS_LOW, METHODS, OPTIMIZERS, SCHEDULES, TUNE
+
+    d = types.SimpleNamespace(
+        **vars(TUNE),
+        variant=S.default_variant,
+        u_max=S.tune_u_max,
+        bounds=types.SimpleNamespace(low=BOUNDS_LOW, high=BOUNDS_HIGH),
+    )
     tun = sub.add_parser(
         "tune",
+        formatter_class=cli.HelpFormatter,
+        epilog=cli.examples(
+            "bsmc tune                                   # the defaults, writes gains.json",
+            "bsmc tune --knots 16 --plot curve.png       # gains scheduled on |theta|",
+            "bsmc tune --method cmaes --budget 60        # CMA-ES for 60 s (cmaes extra)",
+            "bsmc tune --system crane --out crane.json",
+            "bsmc tune --checkpoint ck/ --resume         # continue an interrupted run",
+        ),
         help="tune the eta/gamma gains by gradient descent and write a gains file",
         description=f"Tune the eight BSMC gains of the {S.title} by gradient descent through "
         "the batched simulation and write them as a gains file (docs/gains_file.md). With no "

@@ -53,29 +53,13 @@ from bsmc_jax import (
     system_class,
 )
 
+from .defaults import BOUNDS_HIGH, BOUNDS_LOW, GAIN_NAMES, GRAD_MODES, METHODS, OPTIMIZERS
+from .defaults import SCHEDULES as SCHEDULES
+from .defaults import TUNE as _D
 from .objective import Objective, ScenarioCost, aggregate, scenario_cost
 
-GRAD_MODES = ("rev", "fwd")
-METHODS = ("gradient", "lbfgs", "cmaes", "hybrid")
 #: Fraction of a hybrid run spent on CMA-ES over the constant gains.
 HYBRID_CMAES_FRACTION = 1.0 / 3.0
-SCHEDULES = ("constant", "cosine", "exponential")
-#: optax optimizers accepted by name (each takes ``learning_rate``).
-OPTIMIZERS = (
-    "adam",
-    "adamw",
-    "nadam",
-    "radam",
-    "adabelief",
-    "amsgrad",
-    "lion",
-    "lamb",
-    "rmsprop",
-    "sgd",
-    "adagrad",
-    "yogi",
-)
-GAIN_NAMES = tuple(f"eta{i}" for i in range(1, 5)) + tuple(f"gamma{i}" for i in range(1, 5))
 
 
 class TuneError(ValueError):
@@ -86,8 +70,8 @@ class TuneError(ValueError):
 class Bounds:
     """Lower and upper bounds of ``(η1..η4, γ1..γ4)``; ``low`` may be 0 only for ``γ``."""
 
-    low: tuple[float, ...] = (0.1,) * 4 + (1e-4,) * 4
-    high: tuple[float, ...] = (25.0,) * 4 + (0.5,) * 4
+    low: tuple[float, ...] = BOUNDS_LOW
+    high: tuple[float, ...] = BOUNDS_HIGH
 
     def __post_init__(self) -> None:
         for name in ("low", "high"):
@@ -157,35 +141,35 @@ class TuneConfig:
     variant: str = "paper"
     switching: str = "tanh"
     epsilon: float = 0.01
-    n_train: int = 32
-    n_val: int = 128
+    n_train: int = _D.n_train
+    n_val: int = _D.n_val
     resample: bool = False
-    seed: int = 0
-    T: float = 12.0
-    dt: float = 2e-3
-    mode: str = "sampled"
-    steps: int = 60
-    lr: float = 0.03
-    optimizer: str = "adam"
-    schedule: str = "cosine"
-    clip: float = 1.0
-    grad: str = "rev"
-    restarts: int = 1
+    seed: int = _D.seed
+    T: float = _D.T
+    dt: float = _D.dt
+    mode: str = _D.mode
+    steps: int = _D.steps
+    lr: float = _D.lr
+    optimizer: str = _D.optimizer
+    schedule: str = _D.schedule
+    clip: float = _D.clip
+    grad: str = _D.grad
+    restarts: int = _D.restarts
     restart_scale: float = 0.5
-    val_every: int = 5
-    patience: int = 0
+    val_every: int = _D.val_every
+    patience: int = _D.patience
     u_max: float = 30.0
     bounds_state: tuple[tuple[str, float], ...] | None = None
-    knots: int = 1
+    knots: int = _D.knots
     schedule_variable: str | None = None  # None: the system's default
     schedule_span: float | None = None  # largest knot; None: the system's default
-    method: str = "gradient"
+    method: str = _D.method
     budget: float | None = None  # seconds of tuning (compilation excluded); None: `steps`
     popsize: int | None = None  # CMA-ES population; None: 4 + ⌊3 ln d⌋
     sigma0: float = 0.5  # CMA-ES initial step, in z
     warm_T: float | None = None  # short horizon of a warm start; None: none
     warm_fraction: float = 0.5  # share of the run on the short horizon (at most 0.7)
-    smooth: float = 0.0  # weight of the schedule's roughness in the gradient methods' cost
+    smooth: float = _D.smooth  # weight of the schedule's roughness in the gradient methods' cost
 
     @classmethod
     def for_system(cls, system: str, **kwargs) -> TuneConfig:

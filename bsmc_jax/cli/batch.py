@@ -18,6 +18,13 @@ def add_parser(sub: Any, system_cls: Any) -> None:
     S = system_cls
     bat = sub.add_parser(
         "batch",
+        formatter_class=common.HelpFormatter,
+        epilog=common.examples(
+            "bsmc batch --n 1000                        # 1000 sampled scenarios, summary printed",
+            "bsmc batch --n 10000 --T 40 --out metrics.csv --summary summary.json",
+            "bsmc batch --gains gains.json --n 128 --seed 1 --T 12 --dt 0.002",
+            "bsmc batch --n 2000 --plot hist.png --dtype float32",
+        ),
         help="simulate many sampled scenarios and summarise the outcomes",
         description=f"Simulate a seeded batch of {S.title} scenarios (initial states, "
         "disturbances, plant errors) under BSMC and report the distribution of the metrics "
@@ -156,7 +163,7 @@ def join_processes(args: argparse.Namespace, procs: dict) -> None:
 
 
 def _range_names(S: Any) -> list[str]:
-    from ..sim.sampler import range_names
+    from ..systems.catalog import range_names
 
     return list(range_names(S))
 
@@ -238,7 +245,8 @@ def hist_plot_bytes(result: Any, summary: dict, title: str, fmt: str, system: An
             if "energy" in label and v.min() > 0 and v.max() > 100 * v.min():
                 bins = np.geomspace(v.min(), v.max(), 41)  # heavy tail: log-spaced bins
                 ax.set_xscale("log")
-            ax.hist(v, bins=bins, alpha=0.6, label=f"{name} ({v.size} finite)")
+            what = "settled" if "settling" in label else "not diverged"
+            ax.hist(v, bins=bins, alpha=0.6, label=f"{name} ({v.size} {what})")
         ax.set_xlabel(label)
         ax.set_ylabel("scenarios")
         ax.grid(alpha=0.3)
@@ -331,7 +339,12 @@ def run(args: argparse.Namespace, system_cls: Any) -> int:
         )
     except KeyboardInterrupt:
         if not finished:
-            raise
+            print(
+                "bsmc: interrupted before the first chunk of scenarios finished; "
+                "nothing was written",
+                file=sys.stderr,
+            )
+            return 130
         # Keep every finished chunk: write the scenarios done so far, marked as partial.
         interrupted = True
         result = batch_result_from_chunks(finished)
@@ -348,6 +361,7 @@ def run(args: argparse.Namespace, system_cls: Any) -> int:
         "system": S.name,
         "controller": label,
         "n": args.n,
+        "n_done": n_done,
         "seed": args.seed,
         "T": args.T,
         "dt": args.dt,
@@ -377,12 +391,23 @@ def run(args: argparse.Namespace, system_cls: Any) -> int:
         )
 
     print(f"{label}, {n_done} scenarios (seed {args.seed}), T = {args.T:g} s, {args.dtype}")
+    if interrupted:
+        print(f"interrupted: {n_done} of {args.n} scenarios finished; every figure below is theirs")
     print(
-        f"success {100 * summary['success_rate']:.1f} % ({summary['n_success']}/{args.n}), "
+        f"success {100 * summary['success_rate']:.1f} % ({summary['n_success']}/{n_done}), "
         f"diverged {summary['n_diverged']}, singular {summary['n_singular']}"
     )
+    counts = summary["status_counts"]
+    print(
+        "status: "
+        + ", ".join(f"{k} {v}" for k, v in counts.items() if v)
+        + "  (see the legend below)"
+    )
     ms = summary["metrics"]
-    print(f"{'metric (finite cases)':<34}{'mean':>10}{'median':>10}{'p95':>10}{'max':>10}")
+    print(
+        f"{'metric (runs not diverged: ' + str(summary['n_not_diverged']) + ')':<34}"
+        f"{'mean':>10}{'median':>10}{'p95':>10}{'max':>10}"
+    )
     for key, name in _report_rows(S):
         st = ms[key]
         vals = [
@@ -405,6 +430,13 @@ def run(args: argparse.Namespace, system_cls: Any) -> int:
             )
         )
         print(f"  id {w['id']}: {status}; {_scenario_brief(w['scenario'], S)}")
+    from ..sim.loop import STATUS_HELP
+
+    print("legend: success = every output settled within its band and no divergence;")
+    print("  settling times over the runs that settled; the other metrics over all not diverged;")
+    for st, text in STATUS_HELP.items():
+        if counts.get(st.name.lower()):
+            print(f"  {st.name.lower()}: {text}")
     print(
         f"throughput {summary['throughput_scenario_steps_per_s']:.3g} scenario-steps/s "
         f"({n_done} × {steps} steps in {elapsed:.2f} s, compile included)"

@@ -21,6 +21,19 @@ _VECTOR_FLAG = "--xla_cpu_prefer_vector_width"
 PLOT_FORMATS = (".png", ".pdf", ".svg")
 
 
+class HelpFormatter(argparse.HelpFormatter):
+    """Wraps the description as usual and keeps the examples' lines as written."""
+
+    def _fill_text(self, text: str, width: int, indent: str) -> str:
+        head, sep, tail = text.partition("examples:\n")
+        return super()._fill_text(head, width, indent) + ("\n\n" + sep + tail if sep else "")
+
+
+def examples(*lines: str) -> str:
+    """An ``--help`` epilog: one command per line."""
+    return "examples:\n" + "\n".join(f"  {line}" for line in lines)
+
+
 class BadInput(Exception):
     """Raised for any user error; turned into one line on stderr and exit status 2."""
 
@@ -47,6 +60,12 @@ class Parser(argparse.ArgumentParser):
             close = difflib.get_close_matches(m.group(1).split("=")[0], self._option_names(), 1)
             if close:
                 message += f" (did you mean {close[0]}?)"
+        c = re.search(r"invalid choice: '(.*?)' \(choose from (.*)\)", message)
+        if c:
+            choices = [x.strip(" '") for x in c.group(2).split(",")]
+            close = difflib.get_close_matches(c.group(1), choices, 1)
+            if close:
+                message += f" (did you mean {close[0]!r}?)"
         raise BadInput(message)
 
     def _option_names(self) -> list[str]:
@@ -55,7 +74,7 @@ class Parser(argparse.ArgumentParser):
 
 def _other_systems_state(opt: str, cls: Any) -> bool:
     """Is ``opt`` a ``--<state>0`` or ``--<state>-max`` option of another system only?"""
-    from ..systems import SYSTEMS
+    from ..systems.catalog import INFOS
 
     m = re.fullmatch(r"--([a-z-]+?)(0|-max)", opt.split("=")[0])
     if not m:
@@ -65,7 +84,7 @@ def _other_systems_state(opt: str, cls: Any) -> bool:
         mine = set(cls.state_names)
     else:
         mine = {cls.state_names[i] for i in cls.bounded_states()}
-    return state not in mine and any(state in c.state_names for c in SYSTEMS.values())
+    return state not in mine and any(state in c.state_names for c in INFOS.values())
 
 
 def state_option(state: str) -> str:
@@ -102,19 +121,19 @@ def positive_int(name: str):
 
 
 def add_system_option(p: argparse.ArgumentParser, system_cls: Any) -> None:
-    from ..systems import SYSTEMS
+    from ..systems.catalog import INFOS
 
     p.add_argument(
         "--system",
-        choices=list(SYSTEMS),
+        choices=list(INFOS),
         default=system_cls.name,
-        help=f"the plant ({', '.join(SYSTEMS)}; default cart-pole); "
+        help=f"the plant ({', '.join(INFOS)}; default cart-pole); "
         "`--system NAME --help` lists that system's options",
     )
 
 
 def add_controller_options(p: argparse.ArgumentParser, system_cls: Any) -> None:
-    from ..control.bsmc import SWITCHING_KINDS, VARIANTS
+    from ..systems.catalog import SWITCHING_KINDS, VARIANTS
 
     g = p.add_argument_group("controller")
     g.add_argument("--gains", metavar="FILE", help="gains file (JSON, schema bsmc-gains/1 or /2)")
@@ -144,7 +163,7 @@ def add_bound_options(g: Any, system_cls: Any) -> None:
 
 
 def add_numerics_options(p: argparse.ArgumentParser, system_cls: Any) -> None:
-    from ..sim.loop import MODES
+    from ..systems.catalog import MODES
 
     n = p.add_argument_group("numerics")
     n.add_argument("--T", type=finite("--T"), default=40.0, help="horizon [s] (40)")

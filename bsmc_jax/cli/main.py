@@ -38,7 +38,7 @@ def _plugins() -> list[Any]:
 def _system_from_argv(argv: list[str]) -> Any:
     """The ``--system`` given on the command line (its class), so that each command's
     options and ``--help`` follow that system's states."""
-    from ..systems import DEFAULT_SYSTEM, system_class
+    from ..systems.catalog import DEFAULT_SYSTEM, info_class
 
     name = DEFAULT_SYSTEM
     for i, a in enumerate(argv):
@@ -47,15 +47,22 @@ def _system_from_argv(argv: list[str]) -> Any:
         elif a.startswith("--system="):
             name = a.split("=", 1)[1]
     try:
-        return system_class(name)
+        return info_class(name)
     except ValueError as e:
         raise BadInput(f"--system: {e}") from None
 
 
-def build_parser(system_cls: Any = None, plugins: list[Any] | None = None) -> Parser:
-    from ..systems import CartPole
+def _version() -> str:
+    try:
+        return importlib.metadata.version("bsmc_jax")
+    except importlib.metadata.PackageNotFoundError:  # running from a source tree
+        return "0.0.0+unknown"
 
-    system_cls = CartPole if system_cls is None else system_cls
+
+def build_parser(system_cls: Any = None, plugins: list[Any] | None = None) -> Parser:
+    from ..systems.catalog import CartPoleInfo
+
+    system_cls = CartPoleInfo if system_cls is None else system_cls
     # A parser class of this system's own, so its error messages can name its states
     # (argparse builds the sub-parsers from the class, not from an instance).
     parser_cls = type("Parser", (Parser,), {"system_cls": system_cls})
@@ -64,6 +71,7 @@ def build_parser(system_cls: Any = None, plugins: list[Any] | None = None) -> Pa
         description="Simulate and tune backstepping sliding-mode control (BSMC) of "
         "underactuated systems: the cart-pendulum, the overhead crane and the TORA.",
     )
+    parser.add_argument("--version", action="version", version=f"bsmc {_version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=parser_cls)
     simulate.add_parser(sub, system_cls)
     batch.add_parser(sub, system_cls)
@@ -98,7 +106,9 @@ def main(argv: list[str] | None = None) -> int:
             "batch": batch.run,
             "reproduce": reproduce.run,
         } | {p.name: p.run for p in plugins}
-        return commands[args.command](args, system_cls)
+        from ..systems import system_class  # the model, and JAX, only now
+
+        return commands[args.command](args, system_class(system_cls.name))
     except BadInput as e:
         print(f"bsmc: error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT

@@ -23,7 +23,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from ..io.files import atomic_write_bytes
-from ..systems import CartPole
+from ..systems.catalog import CartPoleInfo
 from . import common
 from .common import BadInput
 
@@ -35,7 +35,7 @@ PAPER_TABLE2_BSMC = {
     "Peak time [s]": (0.312, 0.457),
     "Settling time [s]": (0.865, 0.564),
 }
-_P, _THETA = CartPole.state_index("p"), CartPole.state_index("theta")
+_P, _THETA = CartPoleInfo.state_index("p"), CartPoleInfo.state_index("theta")
 CONTROLLER_NAMES = ("bsmc_table1", "bsmc_tuned", "lqr", "smc")
 LABELS = {
     "bsmc_table1": "BSMC, Table 1 gains",
@@ -283,6 +283,11 @@ def reproduce(
 def add_parser(sub: Any, system_cls: Any) -> None:
     rep = sub.add_parser(
         "reproduce",
+        formatter_class=common.HelpFormatter,
+        epilog=common.examples(
+            "bsmc reproduce --outdir paper/             # tunes first, then Figs 2-5, Table 2",
+            "bsmc reproduce --gains gains.json --outdir paper/",
+        ),
         help="the paper's test for BSMC (Table 1 and tuned gains), LQR and SMC: Figs 2-5, Table 2",
         description="Simulate the paper's test (cart-pendulum, theta0 = 0.5 rad, 0.3 cos t N on "
         "[20, 30] s) for each controller and write Figs 2-5 (PNG) and Table 2 (Markdown and CSV) "

@@ -17,6 +17,14 @@ def add_parser(sub: Any, system_cls: Any) -> None:
     disturbances = list(S.disturbances)
     sim = sub.add_parser(
         "simulate",
+        formatter_class=common.HelpFormatter,
+        epilog=common.examples(
+            "bsmc simulate                               # the default scenario, Table 2 metrics",
+            "bsmc simulate --theta0 0.3 --T 20 --plot run.png --out run.csv",
+            "bsmc simulate --gains gains.json --u-max 20  # tuned gains, 20 N actuator limit",
+            "bsmc simulate --replay metrics.csv --id 17  # re-run row 17 of a bsmc batch",
+            "bsmc simulate --system crane --p0 -2        # another system",
+        ),
         help="simulate one closed-loop run and print its Table 2 metrics",
         description=f"Simulate the {S.title} under BSMC for one scenario (default: "
         + ", ".join(

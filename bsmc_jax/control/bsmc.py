@@ -13,11 +13,11 @@ from jax.typing import ArrayLike
 
 from ..systems import SYSTEMS, CartPole, System
 from ..systems.base import unstack as _unstack
+from ..systems.catalog import SWITCHING_KINDS as SWITCHING_KINDS
+from ..systems.catalog import VARIANTS as VARIANTS
 from .gains import Gains, ScheduledGains
 from .generated_laws import LAWS as GENERATED
 
-SWITCHING_KINDS = ("tanh", "sat", "hard")
-VARIANTS = ("paper", "exact")
 LAWS = ("auto", "ad")
 
 #: Smallest |coefficient of U in ṡ4| used in the division; keeps u finite at a singular point.

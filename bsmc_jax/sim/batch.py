@@ -313,8 +313,13 @@ def _stats(v: np.ndarray) -> dict[str, float | int | None]:
 def summarize(
     result: BatchResult, scenarios: Scenario, worst: int = 5, system: System | None = None
 ) -> dict[str, Any]:
-    """Summary statistics of a batch (JSON-ready): success rate, diverged count, statistics
-    of each metric over the finite cases, and the worst scenarios with their parameters.
+    """Summary statistics of a batch (JSON-ready): success rate, counts per status, statistics
+    of each metric over the runs that did not diverge (a diverged run's state is frozen at its
+    divergence bound, so its metrics describe the bound, not the controller; they are counted
+    apart in ``n_diverged``), and the worst scenarios with their parameters.
+
+    Each statistic's ``count`` is the number of non-diverged runs where the metric is finite
+    (a settling time is infinite where the output did not settle).
 
     Worst first: diverged runs (earliest divergence first), then runs that did not settle,
     then the longest settling time of any output.
@@ -357,6 +362,8 @@ def summarize(
         "n_diverged": int(np.sum(result.diverged)),
         "n_singular": int(np.sum(result.singular)),
         "status_counts": {st.name.lower(): int(np.sum(result.status == int(st))) for st in Status},
-        "metrics": {k: _stats(v) for k, v in m.items()},
+        "metrics_over": "runs that did not diverge",
+        "n_not_diverged": int(np.sum(~np.asarray(result.diverged))),
+        "metrics": {k: _stats(np.asarray(v)[~np.asarray(result.diverged)]) for k, v in m.items()},
         "worst": worst_cases,
     }

@@ -21,9 +21,8 @@ from jax import Array
 
 from ..control.bsmc import ControlOutput
 from ..systems import CartPole, System
+from ..systems.catalog import MODES as MODES
 from .scenario import Scenario
-
-MODES = ("sampled", "continuous")
 
 Controller = Callable[[Array, Array], ControlOutput]
 

@@ -16,25 +16,12 @@ import jax
 import jax.numpy as jnp
 
 from ..io.files import read_json
-from ..systems import DEFAULT_SYSTEM, System, system_class
+from ..systems import DEFAULT_SYSTEM, System, catalog, system_class
 from .scenario import N_DELTA_TERMS, Scenario
 
 Range = tuple[float, float]
 _TWO_PI = 2.0 * math.pi
 
-#: Disturbance fields, in sampling order, with the defaults every system shares.
-DISTURBANCE_FIELDS = (
-    "amplitude", "omega", "phase", "t_on", "duration", "bias",
-    "delta2_amp", "delta2_omega", "delta4_amp", "delta4_omega",
-)  # fmt: skip
-_COMMON_DEFAULTS = {
-    "omega": (0.5, 5.0),
-    "phase": (0.0, _TWO_PI),
-    "t_on": (15.0, 25.0),
-    "duration": (5.0, 10.0),
-    "delta2_omega": (0.5, 5.0),
-    "delta4_omega": (0.5, 5.0),
-}
 _NONNEGATIVE = {"amplitude", "omega", "t_on", "duration", "delta2_amp", "delta2_omega",
                 "delta4_amp", "delta4_omega"}  # fmt: skip
 
@@ -49,27 +36,12 @@ def _system_cls(system: Any) -> type[System]:
 
 def range_names(system: Any = None) -> tuple[str, ...]:
     """Every range name of ``system``, in sampling order."""
-    cls = _system_cls(system)
-    return (
-        tuple(f"{s}0" for s in cls.state_names)
-        + DISTURBANCE_FIELDS
-        + tuple(e.name for e in cls.errors)
-        + tuple(f"noise_{s}" for s in cls.state_names)
-    )
+    return catalog.range_names(_system_cls(system))
 
 
 def default_ranges(system: Any = None) -> dict[str, Range]:
     """The default ranges of ``system``: the system's own, then the shared ones; noise off."""
-    cls = _system_cls(system)
-    out = {}
-    for name in range_names(cls):
-        if name in cls.ranges:
-            out[name] = tuple(cls.ranges[name])
-        elif name in _COMMON_DEFAULTS:
-            out[name] = _COMMON_DEFAULTS[name]
-        else:
-            out[name] = (0.0, 0.0)
-    return out
+    return catalog.default_ranges(_system_cls(system))
 
 
 class ScenarioRanges:

@@ -1,36 +1,62 @@
-"""The systems the pipeline knows, one module each, and their registry."""
+"""The systems the pipeline knows, one module each, and their registry.
+
+The models (and JAX) load on first use of a model name; :mod:`.catalog` holds the metadata
+the command line needs without them.
+"""
 
 from __future__ import annotations
 
-import difflib
+import importlib
+from typing import TYPE_CHECKING
 
-from .base import NO_DISTURBANCE as NO_DISTURBANCE
-from .base import Disturbance as Disturbance
-from .base import Output as Output
-from .base import ParamError as ParamError
-from .base import System as System
-from .cart_pole import CartPole as CartPole
-from .cart_pole import CartPoleParams as CartPoleParams
-from .crane import Crane as Crane
-from .crane import CraneParams as CraneParams
-from .tora import Tora as Tora
-from .tora import ToraParams as ToraParams
+from .catalog import DEFAULT_SYSTEM as DEFAULT_SYSTEM
+from .catalog import INFOS, info_class
+from .catalog import NO_DISTURBANCE as NO_DISTURBANCE
+from .catalog import Disturbance as Disturbance
+from .catalog import Output as Output
+from .catalog import ParamError as ParamError
 
-#: ``--system`` name → class.
-SYSTEMS: dict[str, type[System]] = {cls.name: cls for cls in (CartPole, Crane, Tora)}
-DEFAULT_SYSTEM = CartPole.name
+_LAZY = {
+    "System": ".base",
+    "CartPole": ".cart_pole",
+    "CartPoleParams": ".cart_pole",
+    "Crane": ".crane",
+    "CraneParams": ".crane",
+    "Tora": ".tora",
+    "ToraParams": ".tora",
+}
+_MODULES = {"cart-pole": ".cart_pole", "crane": ".crane", "tora": ".tora"}
+_CLASSES = {"cart-pole": "CartPole", "crane": "Crane", "tora": "Tora"}
+
+
+def __getattr__(name: str):
+    if name == "SYSTEMS":
+        value = {n: system_class(n) for n in INFOS}
+    elif name in _LAZY:
+        value = getattr(importlib.import_module(_LAZY[name], __name__), name)
+    else:
+        raise AttributeError(f"module 'bsmc_jax.systems' has no attribute {name!r}")
+    globals()[name] = value
+    return value
+
+
+if TYPE_CHECKING:
+    from .base import System
+    from .cart_pole import CartPole as CartPole
+    from .cart_pole import CartPoleParams as CartPoleParams
+    from .crane import Crane as Crane
+    from .crane import CraneParams as CraneParams
+    from .tora import Tora as Tora
+    from .tora import ToraParams as ToraParams
+
+    #: ``--system`` name → class.
+    SYSTEMS: dict[str, type[System]]
 
 
 def system_class(name: str) -> type[System]:
     """The system class registered under ``name``; ``ValueError`` names the known ones."""
-    try:
-        return SYSTEMS[name]
-    except KeyError:
-        close = difflib.get_close_matches(name, SYSTEMS, n=1)
-        hint = f" (did you mean {close[0]!r}?)" if close else ""
-        raise ValueError(
-            f"unknown system {name!r}{hint}; expected one of {', '.join(SYSTEMS)}"
-        ) from None
+    info_class(name)  # the error for an unknown name
+    return getattr(importlib.import_module(_MODULES[name], __name__), _CLASSES[name])
 
 
 def get_system(name: str) -> System:

@@ -24,7 +24,7 @@ from __future__ import annotations
 import abc
 import dataclasses
 import math
-from typing import Any, ClassVar
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -33,67 +33,14 @@ from jax import Array
 from jax.typing import ArrayLike
 
 from .. import fastmath as fm
+from .catalog import NO_DISTURBANCE as NO_DISTURBANCE
+from .catalog import Disturbance as Disturbance
+from .catalog import Output as Output
+from .catalog import ParamError as ParamError
+from .catalog import SystemInfo
 
 
-@dataclasses.dataclass(frozen=True)
-class Output:
-    """A named output that metrics, the objective, plots and tables use.
-
-    Attributes:
-        name: metric name (``"pendulum"`` gives the columns ``pendulum.settling_time``, ...).
-        state: index of the state it reads (the error is the state itself: regulation to 0).
-        unit: its unit, e.g. ``"rad"``.
-        band: default absolute settling band ``b_abs`` in that unit.
-        label: words for plots and tables, e.g. ``"rod angle θ"``.
-    """
-
-    name: str
-    state: int
-    unit: str
-    band: float
-    label: str
-
-
-@dataclasses.dataclass(frozen=True)
-class ParamError:
-    """A plant-parameter error that scenarios may apply (the controller never knows it).
-
-    Attributes:
-        name: scenario field name, e.g. ``"M_scale"`` or ``"b_c"``.
-        param: the parameter of ``params`` it changes.
-        kind: ``"scale"`` (true = nominal × value, value > 0, neutral 1) or ``"add"``
-            (true = nominal + value, value ≥ 0, neutral 0).
-        unit: unit of the value (``"–"`` for a scale).
-        doc: words for docs and ``--help``.
-    """
-
-    name: str
-    param: str
-    kind: str
-    unit: str
-    doc: str
-
-    @property
-    def neutral(self) -> float:
-        return 1.0 if self.kind == "scale" else 0.0
-
-
-@dataclasses.dataclass(frozen=True)
-class Disturbance:
-    """A preset external force/torque ``A cos(ω t + φ)`` on ``[t_on, t_off]``."""
-
-    amplitude: float = 0.0
-    omega: float = 1.0
-    phase: float = 0.0
-    t_on: float = math.inf
-    t_off: float = math.inf
-    doc: str = "no disturbance"
-
-
-NO_DISTURBANCE = Disturbance()
-
-
-class System(abc.ABC):
+class System(SystemInfo, abc.ABC):
     """A system the BSMC law can control, and the pipeline can simulate, measure and tune.
 
     Subclasses are registered frozen dataclasses with one field, ``params``; the class
@@ -121,31 +68,6 @@ class System(abc.ABC):
         schedule_variable: the state scheduled gains follow by default (the unactuated
             coordinate), and ``schedule_span`` the largest ``|x|`` its knots reach by default.
     """
-
-    name: ClassVar[str]
-    title: ClassVar[str]
-    state_names: ClassVar[tuple[str, ...]]
-    state_units: ClassVar[tuple[str, ...]]
-    state_labels: ClassVar[tuple[str, ...]]
-    input_name: ClassVar[str] = "u"
-    input_unit: ClassVar[str] = "N"
-    input_label: ClassVar[str] = "control input u"
-    outputs: ClassVar[tuple[Output, ...]]
-    errors: ClassVar[tuple[ParamError, ...]]
-    param_names: ClassVar[tuple[str, ...]]
-    bounds: ClassVar[tuple[float, ...]]
-    domain: ClassVar[tuple[tuple[float, float], ...]]
-    default_x0: ClassVar[tuple[float, ...]]
-    disturbances: ClassVar[dict[str, Disturbance]]
-    default_eta: ClassVar[tuple[float, ...]]
-    default_gamma: ClassVar[tuple[float, ...]]
-    default_variant: ClassVar[str] = "paper"
-    ranges: ClassVar[dict[str, tuple[float, float]]]
-    lqr_q: ClassVar[tuple[float, ...]]
-    lqr_r: ClassVar[float] = 1.0
-    tune_u_max: ClassVar[float] = 30.0
-    schedule_variable: ClassVar[str]
-    schedule_span: ClassVar[float]
 
     params: Any
 
@@ -215,38 +137,6 @@ class System(abc.ABC):
         """``∂ξ̇/∂U``: the vector field is ``drift(ξ) + input_direction(ξ)·U``."""
         zero = jnp.zeros_like(xi[0])
         return jnp.stack([zero, zero, zero, self.G2(xi)])
-
-    # --- derived metadata -----------------------------------------------------------------
-
-    @classmethod
-    def state_index(cls, name: str) -> int:
-        return cls.state_names.index(name)
-
-    @classmethod
-    def bounded_states(cls) -> tuple[int, ...]:
-        """Indices of the states with a finite default divergence bound."""
-        return tuple(i for i, b in enumerate(cls.bounds) if math.isfinite(b))
-
-    @classmethod
-    def default_scenario_kwargs(cls, disturbance: str | None = None) -> dict[str, Any]:
-        """Fields of the default :class:`~bsmc_jax.Scenario` (initial state and force)."""
-        name = next(iter(cls.disturbances)) if disturbance is None else disturbance
-        if name not in cls.disturbances:
-            raise ValueError(
-                f"unknown disturbance preset {name!r} for {cls.name}; "
-                f"expected one of {tuple(cls.disturbances)}"
-            )
-        d = cls.disturbances[name]
-        return dict(
-            x0=np.asarray(cls.default_x0, np.float64),
-            amplitude=d.amplitude,
-            omega=d.omega,
-            phase=d.phase,
-            t_on=d.t_on,
-            t_off=d.t_off,
-            errors={e.name: e.neutral for e in cls.errors},
-            noise_std=np.zeros(len(cls.state_names)),
-        )
 
     def param_values(self) -> dict[str, float]:
         """The ``plant`` block of the gains file: named parameters as floats."""

@@ -17,7 +17,10 @@ from jax import Array
 from jax.typing import ArrayLike
 
 from .. import fastmath as fm
-from .base import NO_DISTURBANCE, Disturbance, Output, ParamError, System, TanProduct
+from .base import System, TanProduct
+from .catalog import TABLE1_ETA as TABLE1_ETA
+from .catalog import TABLE1_GAMMA as TABLE1_GAMMA
+from .catalog import CartPoleInfo
 
 _TWO_PI = 2.0 * math.pi
 
@@ -117,14 +120,9 @@ def total_energy(params: CartPoleParams, x: ArrayLike) -> Array:
     return kinetic + m * g * l * c
 
 
-#: The paper's Table 1 gains.
-TABLE1_ETA = (2.45, 2.41, 2.40, 2.24)
-TABLE1_GAMMA = (0.006, 0.006, 0.006, 0.006)
-
-
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
-class CartPole(TanProduct, System):
+class CartPole(CartPoleInfo, TanProduct, System):
     """The cart-pendulum and its regular form (paper eqs. 28–29)::
 
         y1 = p + (4l/3) ln((1 + sinθ)/cosθ)      y2 = ṗ + 4l θ̇ / (3 cosθ)
@@ -140,53 +138,6 @@ class CartPole(TanProduct, System):
         >>> sys = CartPole()                       # nominal parameters
         >>> sys.dynamics(jnp.array([0.0, 0.0, 0.1, 0.0]), 1.0)
     """
-
-    name = "cart-pole"
-    title = "cart-pendulum"
-    state_names = ("p", "p_dot", "theta", "theta_dot")
-    state_units = ("m", "m/s", "rad", "rad/s")
-    state_labels = ("cart position p", "cart speed ṗ", "rod angle θ", "rod rate θ̇")
-    input_label = "control input u"
-    outputs = (
-        Output("pendulum", 2, "rad", 0.01, "rod angle θ"),
-        Output("cart", 0, "m", 0.01, "cart position p"),
-    )
-    errors = (
-        ParamError("M_scale", "M", "scale", "–", "true/nominal cart mass"),
-        ParamError("m_scale", "m", "scale", "–", "true/nominal rod mass"),
-        ParamError("l_scale", "l", "scale", "–", "true/nominal rod half-length"),
-        ParamError("b_c", "b_c", "add", "N·s/m", "viscous cart friction"),
-        ParamError("b_p", "b_p", "add", "N·m·s/rad", "viscous pivot friction"),
-    )
-    param_names = ("M", "m", "l", "g")
-    bounds = (50.0, math.inf, 1.4, math.inf)
-    domain = ((-math.inf, math.inf), (-math.inf, math.inf), (-0.5 * math.pi, 0.5 * math.pi),
-              (-math.inf, math.inf))  # fmt: skip
-    default_x0 = (0.0, 0.0, 0.5, 0.0)
-    disturbances = {
-        "paper": Disturbance(0.3, 1.0, 0.0, 20.0, 30.0, "0.3 cos(t) N on [20, 30] s"),
-        "none": NO_DISTURBANCE,
-    }
-    default_eta = TABLE1_ETA
-    default_gamma = TABLE1_GAMMA
-    schedule_variable = "theta"
-    schedule_span = 0.7  # rad: past the sampled |θ0| ≤ 0.6
-    ranges = {
-        "p0": (-0.5, 0.5),
-        "p_dot0": (-0.2, 0.2),
-        "theta0": (-0.6, 0.6),
-        "theta_dot0": (-0.3, 0.3),
-        "amplitude": (0.0, 1.0),
-        "bias": (-0.05, 0.05),
-        "delta2_amp": (0.0, 0.01),
-        "delta4_amp": (0.0, 0.05),
-        "M_scale": (0.8, 1.2),
-        "m_scale": (0.8, 1.2),
-        "l_scale": (0.8, 1.2),
-        "b_c": (0.0, 0.1),
-        "b_p": (0.0, 0.01),
-    }
-    lqr_q = (10.0, 1.0, 100.0, 1.0)
 
     params: CartPoleParams = dataclasses.field(default_factory=CartPoleParams)
 

@@ -13,7 +13,6 @@ with viscous trolley friction ``b_c`` and rope-pivot damping ``b_p`` (plant only
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import jax
 import jax.numpy as jnp
@@ -21,7 +20,10 @@ from jax import Array
 from jax.typing import ArrayLike
 
 from .. import fastmath as fm
-from .base import NO_DISTURBANCE, Disturbance, Output, ParamError, System, TanProduct
+from .base import System, TanProduct
+from .catalog import CRANE_ETA as CRANE_ETA
+from .catalog import CRANE_GAMMA as CRANE_GAMMA
+from .catalog import CraneInfo
 
 
 @jax.tree_util.register_dataclass
@@ -95,15 +97,9 @@ def crane_energy(params: CraneParams, x: ArrayLike) -> Array:
     )
 
 
-#: Default gains: ``bsmc tune --system crane`` (defaults, from η = (1.5, 1.5, 3, 3),
-#: γ = 0.006), rounded; the file is docs/crane_gains.json, the run docs/crane.md.
-CRANE_ETA = (3.5233, 3.7371, 5.1108, 5.2288)
-CRANE_GAMMA = (0.0177, 0.0178, 0.0257, 0.0188)
-
-
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
-class Crane(TanProduct, System):
+class Crane(CraneInfo, TanProduct, System):
     """The overhead crane and its regular form::
 
         y1 = p + l ln((1 + sinφ)/cosφ)           y2 = ṗ + l φ̇ / cosφ
@@ -118,56 +114,6 @@ class Crane(TanProduct, System):
     ``Γ̂1 = −g`` never vanishes, while the ``"paper"`` variant's ``Γ̂1`` passes through 0 where
     ``l φ̇² = g cosφ``, so ``"exact"`` is the crane's default. Valid on ``|φ| < π/2``.
     """
-
-    name = "crane"
-    title = "overhead crane"
-    state_names = ("p", "p_dot", "phi", "phi_dot")
-    state_units = ("m", "m/s", "rad", "rad/s")
-    state_labels = ("trolley position p", "trolley speed ṗ", "swing angle φ", "swing rate φ̇")
-    input_label = "trolley force u"
-    outputs = (
-        Output("trolley", 0, "m", 0.01, "trolley position p"),
-        Output("swing", 2, "rad", 0.01, "swing angle φ"),
-    )
-    errors = (
-        ParamError("M_scale", "M", "scale", "–", "true/nominal trolley mass"),
-        ParamError("m_scale", "m", "scale", "–", "true/nominal load mass"),
-        ParamError("l_scale", "l", "scale", "–", "true/nominal rope length"),
-        ParamError("b_c", "b_c", "add", "N·s/m", "viscous trolley friction"),
-        ParamError("b_p", "b_p", "add", "N·m·s/rad", "damping at the rope pivot"),
-    )
-    param_names = ("M", "m", "l", "g")
-    bounds = (50.0, math.inf, 1.4, math.inf)
-    domain = ((-math.inf, math.inf), (-math.inf, math.inf), (-0.5 * math.pi, 0.5 * math.pi),
-              (-math.inf, math.inf))  # fmt: skip
-    default_x0 = (-1.0, 0.0, 0.0, 0.0)
-    disturbances = {
-        "none": NO_DISTURBANCE,
-        "paper": Disturbance(
-            0.3, 1.0, 0.0, 20.0, 30.0, "0.3 cos(t) N on the trolley on [20, 30] s"
-        ),
-    }
-    default_eta = CRANE_ETA
-    default_gamma = CRANE_GAMMA
-    default_variant = "exact"
-    schedule_variable = "phi"
-    schedule_span = 0.35  # rad: past the sampled |φ0| ≤ 0.3
-    ranges = {
-        "p0": (-1.5, 1.5),
-        "p_dot0": (-0.2, 0.2),
-        "phi0": (-0.3, 0.3),
-        "phi_dot0": (-0.3, 0.3),
-        "amplitude": (0.0, 1.0),
-        "bias": (-0.05, 0.05),
-        "delta2_amp": (0.0, 0.01),
-        "delta4_amp": (0.0, 0.05),
-        "M_scale": (0.8, 1.2),
-        "m_scale": (0.8, 1.2),
-        "l_scale": (0.8, 1.2),
-        "b_c": (0.0, 0.1),
-        "b_p": (0.0, 0.01),
-    }
-    lqr_q = (10.0, 1.0, 10.0, 1.0)
 
     params: CraneParams = dataclasses.field(default_factory=CraneParams)
 

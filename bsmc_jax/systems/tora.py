@@ -15,7 +15,6 @@ with viscous cart damping ``b_x`` and rotor friction ``b_θ`` (plant only).
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import jax
 import jax.numpy as jnp
@@ -23,7 +22,10 @@ from jax import Array
 from jax.typing import ArrayLike
 
 from .. import fastmath as fm
-from .base import NO_DISTURBANCE, Disturbance, Output, ParamError, System
+from .base import System
+from .catalog import TORA_ETA as TORA_ETA
+from .catalog import TORA_GAMMA as TORA_GAMMA
+from .catalog import ToraInfo
 
 #: Largest ``|sin z1*|`` the saturated virtual control asks for.
 SIN_MAX = 0.9
@@ -98,13 +100,9 @@ def tora_energy(params: ToraParams, x: ArrayLike) -> Array:
     )
 
 
-TORA_ETA = (2.0, 2.0, 20.0, 20.0)
-TORA_GAMMA = (0.001, 0.001, 0.001, 0.001)
-
-
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
-class Tora(System):
+class Tora(ToraInfo, System):
     """The TORA in regular form, with ``μ = m e / (M + m)``::
 
         y1 = x + μ sinθ                y2 = ẋ + μ θ̇ cosθ
@@ -125,59 +123,6 @@ class Tora(System):
     Both variants are the same here (``z2`` does not enter the ``y2`` drift). The law is defined
     for every finite state.
     """
-
-    name = "tora"
-    title = "TORA"
-    state_names = ("x", "x_dot", "theta", "theta_dot")
-    state_units = ("m", "m/s", "rad", "rad/s")
-    state_labels = ("cart displacement x", "cart velocity ẋ", "rotor angle θ", "rotor rate θ̇")
-    input_unit = "N·m"
-    input_label = "rotor torque N"
-    outputs = (
-        Output("cart", 0, "m", 0.001, "cart displacement x"),
-        Output("rotor", 2, "rad", 0.01, "rotor angle θ"),
-    )
-    errors = (
-        ParamError("M_scale", "M", "scale", "–", "true/nominal cart mass"),
-        ParamError("m_scale", "m", "scale", "–", "true/nominal proof mass"),
-        ParamError("e_scale", "e", "scale", "–", "true/nominal eccentricity"),
-        ParamError("I_scale", "I", "scale", "–", "true/nominal rotor inertia"),
-        ParamError("k_scale", "k", "scale", "–", "true/nominal spring stiffness"),
-        ParamError("b_x", "b_x", "add", "N·s/m", "viscous cart damping"),
-        ParamError("b_theta", "b_theta", "add", "N·m·s/rad", "viscous rotor friction"),
-    )
-    param_names = ("M", "m", "e", "I", "k")
-    bounds = (0.5, math.inf, math.inf, 1000.0)
-    domain = ((-math.inf, math.inf),) * 4
-    default_x0 = (0.025, 0.0, 0.0, 0.0)
-    disturbances = {
-        "none": NO_DISTURBANCE,
-        "paper": Disturbance(0.003, 1.0, 0.0, 20.0, 30.0, "0.003 cos(t) N·m on [20, 30] s"),
-    }
-    default_eta = TORA_ETA
-    default_gamma = TORA_GAMMA
-    default_variant = "exact"
-    schedule_variable = "x"
-    schedule_span = 0.01  # m: twice the sampled |x0| ≤ 5 mm
-    ranges = {
-        "x0": (-0.005, 0.005),
-        "x_dot0": (-0.01, 0.01),
-        "theta0": (-0.5, 0.5),
-        "theta_dot0": (-0.5, 0.5),
-        "amplitude": (0.0, 0.003),
-        "bias": (-0.0005, 0.0005),
-        "delta2_amp": (0.0, 0.001),
-        "delta4_amp": (0.0, 0.05),
-        "M_scale": (0.9, 1.1),
-        "m_scale": (0.9, 1.1),
-        "e_scale": (0.9, 1.1),
-        "I_scale": (0.9, 1.1),
-        "k_scale": (0.9, 1.1),
-        "b_x": (0.0, 0.1),
-        "b_theta": (0.0, 1e-4),
-    }
-    lqr_q = (1000.0, 1.0, 1.0, 0.1)
-    tune_u_max = 1.0
 
     params: ToraParams = dataclasses.field(default_factory=ToraParams)
 
