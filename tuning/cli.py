@@ -622,6 +622,7 @@ def run(args: argparse.Namespace, S) -> int:
     last_val: dict = {}
 
     def on_step(step: int, J: float, v: dict | None) -> None:
+        cli.check_interrupt()  # after each finished step
         if v is not None:
             last_val.update(v)
         if not show:

@@ -171,12 +171,13 @@ def _range_names(S: Any) -> list[str]:
 class Progress:
     """A one-line progress bar on stderr, redrawn after each chunk."""
 
-    def __init__(self, total: int, steps: int) -> None:
+    def __init__(self, total: int, steps: int, show: bool = True) -> None:
         self.total, self.steps = total, steps
         self.t0 = time.perf_counter()
-        self.enabled = sys.stderr.isatty() or bool(os.environ.get("BSMC_PROGRESS"))
+        self.enabled = show and (sys.stderr.isatty() or bool(os.environ.get("BSMC_PROGRESS")))
 
     def __call__(self, done: int, total: int) -> None:
+        common.check_interrupt()  # after each chunk: stop here if Ctrl-C was pressed
         if not self.enabled:
             return
         el = time.perf_counter() - self.t0
@@ -319,7 +320,9 @@ def run(args: argparse.Namespace, system_cls: Any) -> int:
     from ..sim.sampler import sample_scenarios
 
     steps = num_steps(args.T, args.dt)
+    limits = common.limits_of(args, spec, S)
     scenarios = sample_scenarios(jax.random.key(args.seed), args.n, ranges, dtype=dtype)
+    common.check_interrupt()
     t0 = time.perf_counter()
     finished: list = []
     interrupted = False
@@ -330,10 +333,10 @@ def run(args: argparse.Namespace, system_cls: Any) -> int:
             T=args.T,
             dt=args.dt,
             mode=args.mode,
-            limits=common.limits_of(args, spec, S),
+            limits=limits,
             plant=plant,
             chunk=args.chunk,
-            progress=Progress(args.n, steps) if lead else None,
+            progress=Progress(args.n, steps, show=lead),
             sink=finished,
             devices=jax.devices() if jax.process_count() > 1 else None,
         )
@@ -369,6 +372,12 @@ def run(args: argparse.Namespace, system_cls: Any) -> int:
         "dtype": args.dtype,
         "chunk": args.chunk or CHUNK_PER_DEVICE * jax.device_count(),
         "gains": args.gains,
+        "gains_source": common.gains_source(args, spec),
+        "gains_file": spec.to_json(),
+        "variant": args.variant or spec.variant,
+        "switching": args.switching or spec.switching,
+        "epsilon": spec.epsilon if args.epsilon is None else args.epsilon,
+        "u_max": None if math.isinf(limits.u_max) else float(limits.u_max),
         "bounds": common.bounds_of(args, S),
         "ranges": ranges.to_json(),
         "devices": [str(d) for d in jax.devices()],
@@ -382,6 +391,9 @@ def run(args: argparse.Namespace, system_cls: Any) -> int:
         return 130 if interrupted else 0
     if out is not None:
         atomic_write_bytes(out, batch_csv_bytes(scenarios, result, n_done, S()))
+        # The run's settings next to the rows, for `bsmc simulate --replay`.
+        settings_text = json.dumps(summary["settings"], indent=2, allow_nan=False) + "\n"
+        atomic_write_bytes(common.settings_path(out), settings_text.encode("utf-8"))
     if summary_path is not None:
         text = json.dumps(summary, indent=2, allow_nan=False) + "\n"
         atomic_write_bytes(summary_path, text.encode("utf-8"))
@@ -441,7 +453,7 @@ def run(args: argparse.Namespace, system_cls: Any) -> int:
         f"throughput {summary['throughput_scenario_steps_per_s']:.3g} scenario-steps/s "
         f"({n_done} × {steps} steps in {elapsed:.2f} s, compile included)"
     )
-    for path in (out, summary_path, plot):
+    for path in (out, out and common.settings_path(out), summary_path, plot):
         if path is not None:
             print(f"wrote {path}")
     return 130 if interrupted else 0

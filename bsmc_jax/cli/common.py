@@ -34,6 +34,48 @@ def examples(*lines: str) -> str:
     return "examples:\n" + "\n".join(f"  {line}" for line in lines)
 
 
+_interrupt = {"seen": False}
+
+
+def catch_interrupts() -> None:
+    """Note every Ctrl-C, besides raising ``KeyboardInterrupt`` as usual.
+
+    Python raises the interrupt in whatever code runs when the signal arrives; inside a
+    garbage-collector callback (JAX has one) it is printed and ignored, and the run would go
+    on. :func:`check_interrupt` at each unit of work (a chunk, a tuning step) raises it again
+    there."""
+    import signal
+
+    def handler(signum: int, frame: Any) -> None:
+        _interrupt["seen"] = True
+        raise KeyboardInterrupt
+
+    try:
+        signal.signal(signal.SIGINT, handler)
+    except ValueError:  # not the main thread (e.g. called from a test's worker thread)
+        return
+    import sys
+
+    default = sys.unraisablehook
+
+    def quiet(unraisable: Any) -> None:
+        # An interrupt swallowed by a callback: noted above, raised again at the next check.
+        if not isinstance(unraisable.exc_value, KeyboardInterrupt):
+            default(unraisable)
+
+    sys.unraisablehook = quiet
+
+
+def check_interrupt() -> None:
+    """Raise ``KeyboardInterrupt`` if a Ctrl-C was seen (and perhaps swallowed)."""
+    if _interrupt["seen"]:
+        raise KeyboardInterrupt
+
+
+def interrupted() -> bool:
+    return _interrupt["seen"]
+
+
 class BadInput(Exception):
     """Raised for any user error; turned into one line on stderr and exit status 2."""
 
@@ -315,6 +357,24 @@ def load_spec(args: argparse.Namespace, system_cls: Any) -> Any:
     return spec
 
 
+def gains_source(args: argparse.Namespace, spec: Any) -> str:
+    """Where the gains of a run come from, in words."""
+    if getattr(args, "gains", None):
+        return f"gains file {args.gains}"
+    return f"the {spec.plant.title}'s default gains"
+
+
+def settings_path(csv_path: Any) -> Path:
+    """``metrics.csv`` → ``metrics.settings.json``: a batch's settings beside its rows."""
+    p = Path(csv_path)
+    return p.with_name(p.stem + ".settings.json")
+
+
+def given(args: argparse.Namespace, option: str) -> bool:
+    """Was ``option`` on the command line (not just its default)?"""
+    return any(a == option or a.startswith(option + "=") for a in getattr(args, "_argv", ()))
+
+
 def load_ranges(args: argparse.Namespace, system_cls: Any) -> Any:
     """``--ranges`` (or the system's defaults), validated, inside the divergence bounds."""
     from ..sim.sampler import ScenarioRanges, load_ranges
@@ -381,6 +441,7 @@ def setup(args: argparse.Namespace, spec: Any) -> Setup:
     label = f"BSMC ({variant}, {switching_kind}, ε = {epsilon:g}), {args.mode}, dt = {args.dt:g} s"
     if plant.name != "cart-pole":
         label = f"{plant.title}: {label}"
+    check_interrupt()  # a Ctrl-C swallowed while JAX was importing stops here
     return Setup(ctrl, plant, dtype, label)
 
 

@@ -18,8 +18,10 @@ from .common import (
     EXIT_BAD_INPUT,
     BadInput,
     Parser,
+    catch_interrupts,
     configure_cpu_vector_width,
     configure_host_devices,
+    interrupted,
 )
 
 #: Entry-point group of command plug-ins: objects with ``name``, ``add_parser(sub,
@@ -85,6 +87,7 @@ def build_parser(system_cls: Any = None, plugins: list[Any] | None = None) -> Pa
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     try:
+        catch_interrupts()
         configure_host_devices()
         # Wider vectors speed up a batch but slow the tuner's small-batch gradient
         # (measured 1.5x slower at B = 32), so only the batch command asks for them.
@@ -108,12 +111,20 @@ def main(argv: list[str] | None = None) -> int:
         } | {p.name: p.run for p in plugins}
         from ..systems import system_class  # the model, and JAX, only now
 
-        return commands[args.command](args, system_class(system_cls.name))
+        args._argv = argv  # which options were given (a replay refuses contradicting ones)
+        rc = commands[args.command](args, system_class(system_cls.name))
+        if interrupted() and rc != 130:  # a Ctrl-C swallowed on the way; the work finished
+            print("bsmc: interrupted, after the run had finished and written its outputs",
+                  file=sys.stderr)  # fmt: skip
+            return 130
+        return rc
     except BadInput as e:
         print(f"bsmc: error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
-        print("bsmc: interrupted", file=sys.stderr)
+        # Outputs are written whole at the end, so an interrupt that reaches here (while
+        # starting up, compiling or simulating) left nothing behind.
+        print("bsmc: interrupted before any result; nothing was written", file=sys.stderr)
         return 130
     except BrokenPipeError:
         # The reader of stdout went away (e.g. `| head`); nothing more to say.

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import io
 import math
 import time
@@ -57,13 +58,19 @@ def add_parser(sub: Any, system_cls: Any) -> None:
     s.add_argument(
         "--replay",
         metavar="METRICS.csv",
-        help="take the whole scenario (state, disturbances, plant errors) from a row of "
-        "bsmc batch --out; with --id",
+        help="replay a row of bsmc batch --out: its scenario (state, disturbances, plant "
+        "errors) and the batch's settings (horizon, step, mode, precision, gains, limits, "
+        "from METRICS.settings.json beside it); with --id",
     )
     s.add_argument("--id", type=int, help="scenario id to replay")
     common.add_numerics_options(sim, S)
     o = sim.add_argument_group("output")
     o.add_argument("--out", metavar="FILE.csv", help=f"write the trajectory as CSV ({_header(S)})")
+    o.add_argument(
+        "--summary",
+        metavar="FILE.json",
+        help="write the run's metrics (the columns of bsmc batch --out), status and settings",
+    )
     o.add_argument(
         "--decimate",
         type=common.positive_int("--decimate"),
@@ -189,8 +196,68 @@ def _replay_row(path: str, scenario_id: int) -> dict[str, float]:
     raise BadInput(f"--replay {path}: no scenario with id {scenario_id}")
 
 
+def _replay_settings(args: argparse.Namespace, S: Any) -> Any:
+    """Read the batch's settings beside ``--replay`` and put them into ``args``; an option
+    given on the command line that contradicts them is bad input. Returns the gains file."""
+    import json
+
+    from ..io.gains_file import GainsFileError, parse_gains_json
+
+    path = common.settings_path(args.replay)
+    try:
+        settings = json.loads(path.read_text(encoding="utf-8"))
+        if not isinstance(settings, dict):
+            raise ValueError("not a JSON object")
+    except FileNotFoundError:
+        raise BadInput(
+            f"--replay {args.replay}: no {path.name} beside it (bsmc batch --out writes it); "
+            "without the batch's settings the row cannot be replayed"
+        ) from None
+    except (OSError, ValueError) as e:
+        raise BadInput(f"--replay: cannot read {path} ({e})") from None
+    if settings.get("system") != S.name:
+        raise BadInput(
+            f"--replay {args.replay}: the batch simulated the {settings.get('system')} system "
+            f"(add --system {settings.get('system')})"
+        )
+    try:
+        spec = parse_gains_json(settings["gains_file"], f"{path} gains")
+        wanted = {
+            "--T": ("T", float(settings["T"])),
+            "--dt": ("dt", float(settings["dt"])),
+            "--mode": ("mode", settings["mode"]),
+            "--dtype": ("dtype", settings["dtype"]),
+            "--variant": ("variant", settings["variant"]),
+            "--switching": ("switching", settings["switching"]),
+            "--epsilon": ("epsilon", float(settings["epsilon"])),
+            "--u-max": ("u_max", settings["u_max"]),
+        }
+        for s, b in settings["bounds"].items():
+            wanted[state_option(s) + "-max"] = (f"bound_{s}", float(b))
+    except (KeyError, TypeError, ValueError, GainsFileError) as e:
+        raise BadInput(f"--replay: {path} is incomplete or malformed ({e})") from None
+    if common.given(args, "--gains"):
+        raise BadInput(
+            f"--replay uses the batch's gains ({settings['gains_source']}); drop --gains"
+        )
+    for opt, (dest, value) in wanted.items():
+        mine = getattr(args, dest, None)
+        if common.given(args, opt) and mine != value:
+            raise BadInput(
+                f"{opt} {mine} contradicts the replayed batch's {dest} = {value}; drop {opt}"
+            )
+        setattr(args, dest, value)
+    if args.u_max is None:
+        spec = dataclasses.replace(spec, u_max=math.inf)  # the batch ran without a limit
+    args.gains_source = f"{settings['gains_source']} (as the batch {args.replay} ran)"
+    return spec
+
+
 def run(args: argparse.Namespace, system_cls: Any) -> int:
     S = system_cls
+    replay_spec = None
+    if args.replay is not None and args.id is not None:
+        replay_spec = _replay_settings(args, S)
     common.check_limits_args(args, S)
     x0_keys = [f"x0_{s}" for s in S.state_names]
     replay = None
@@ -226,7 +293,8 @@ def run(args: argparse.Namespace, system_cls: Any) -> int:
             )
     out = common.check_output(args.out, "--out", (".csv",))
     plot = common.check_output(args.plot, "--plot", common.PLOT_FORMATS)
-    spec = common.load_spec(args, S)
+    summary_path = common.check_output(args.summary, "--summary", (".json",))
+    spec = replay_spec if replay_spec is not None else common.load_spec(args, S)
     ctrl, plant, dtype, label = common.setup(args, spec)
 
     import jax
@@ -270,8 +338,34 @@ def run(args: argparse.Namespace, system_cls: Any) -> int:
     if plot is not None:
         atomic_write_bytes(plot, plot_bytes(traj, scenario, title, plot.suffix[1:].lower(), S))
 
+    limits = common.limits_of(args, spec, S)
+    source = getattr(args, "gains_source", None) or common.gains_source(args, spec)
+    g = spec.gains
+    if hasattr(g, "knots"):
+        gains_text = f"scheduled on |{g.variable}|, {len(g.knots)} knots"
+    else:
+        gains_text = f"η = {np.round(np.asarray(g.eta), 4).tolist()}, γ = " + str(
+            np.round(np.asarray(g.gamma), 5).tolist()
+        )
+    if math.isfinite(limits.u_max):
+        whence = (
+            "the replayed batch"
+            if replay_spec is not None
+            else "--u-max"
+            if args.u_max is not None
+            else "the gains file's controller.u_max"
+        )
+        limit_text = f"|u| ≤ {limits.u_max:g} {S.input_unit} (from {whence})"
+    else:
+        limit_text = "no actuator limit"
+    bounds_text = ", ".join(f"|{k}| < {v:g}" for k, v in limits.bounds.items())
     print(title)
-    print(f"T = {args.T:g} s, {args.dtype}, simulated in {elapsed:.2f} s (compile included)")
+    print(f"gains: {source}: {gains_text}")
+    print(f"limits: {limit_text}; divergence where not {bounds_text}")
+    print(
+        f"T = {args.T:g} s, dt = {args.dt:g} s, {args.mode}, {args.dtype}, simulated in "
+        f"{elapsed:.2f} s (compile included)"
+    )
     disturbed = bool(np.isfinite(np.asarray(scenario.t_on))) and args.T > float(scenario.t_on)
     print(metrics_table(m, disturbed, S))
     if bool(traj.diverged):
@@ -286,7 +380,31 @@ def run(args: argparse.Namespace, system_cls: Any) -> int:
             f"{float(traj.min_abs_coeff):.3g}, max demanded |u| = "
             f"{float(traj.max_abs_u_demand):.4g} {S.input_unit}"
         )
-    for path in (out, plot):
+    if summary_path is not None:
+        import json
+
+        doc = {
+            "metrics": {
+                k: (float(v) if np.isfinite(v) else None)
+                for k, v in ((k, float(np.asarray(v))) for k, v in m.columns().items())
+            },
+            "status": Status(int(traj.status)).name.lower(),
+            "diverged": bool(traj.diverged),
+            "t_diverged": float(traj.t_diverged) if bool(traj.diverged) else None,
+            "settings": {
+                "system": S.name,
+                "T": args.T,
+                "dt": args.dt,
+                "mode": args.mode,
+                "dtype": args.dtype,
+                "gains_source": source,
+                "u_max": None if math.isinf(limits.u_max) else float(limits.u_max),
+                "bounds": limits.bounds,
+                "replay": None if args.replay is None else {"file": args.replay, "id": args.id},
+            },
+        }
+        atomic_write_bytes(summary_path, (json.dumps(doc, indent=2) + "\n").encode("utf-8"))
+    for path in (out, plot, summary_path):
         if path is not None:
             print(f"wrote {path}")
     return 0
