@@ -149,3 +149,30 @@ def test_interrupt_mid_batch_reports_only_what_finished(tmp_path):
     assert sum(s["status_counts"].values()) == len(rows)
     assert f"({s['n_success']}/{len(rows)})" in out
     assert f"{len(rows)} of 4096 scenarios finished" in out
+
+
+def test_a_disturbance_past_the_horizon_is_warned_about(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert main(["simulate", "--T", "0.5", "--dt", "0.005"]) == 0
+    cap = capsys.readouterr()
+    assert "warning: the disturbance acts on [20, 30] s, past the horizon T = 0.5 s" in cap.err
+    assert "gains: the cart-pendulum's default gains" in cap.out
+    assert "limits: no actuator limit" in cap.out
+    assert main(["batch", "--n", "2", "--T", "0.5", "--dt", "0.005"]) == 0
+    assert "none is simulated" in capsys.readouterr().err
+
+
+def test_progress_without_a_terminal_is_whole_lines(tmp_path):
+    res = subprocess.run(
+        [sys.executable, "-m", "bsmc_jax", "batch", "--n", "4", "--chunk", "2", "--T", "0.5",
+         "--dt", "0.005"],
+        capture_output=True, text=True, cwd=tmp_path,
+        env=dict(ENV, BSMC_PROGRESS_EVERY="0", BSMC_HOST_DEVICES="1"), timeout=300,
+    )  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    lines = [ln for ln in res.stderr.splitlines() if "scenarios," in ln]
+    assert [ln.split("]")[1].split(",")[0].strip() for ln in lines] == [
+        "2/4 scenarios",
+        "4/4 scenarios",
+    ]
+    assert "\r" not in res.stderr

@@ -11,7 +11,6 @@ from __future__ import annotations
 import argparse
 import datetime
 import math
-import os
 import platform
 import sys
 import time
@@ -414,6 +413,20 @@ def _plot_bytes(hist, fmt: str, S, gains=None, variable: str | None = None) -> b
     a1.plot(hist.val_step, hist.val_cost, "o-", label="validation batch", ms=3)
     a1.set_ylabel("objective J [–]")
     a1.set_yscale("log")
+    # Plain numbers on the log axis (not 10¹, 9×10⁰, ...).
+    from matplotlib.ticker import FuncFormatter, LogLocator
+
+    a1.yaxis.set_major_locator(LogLocator(subs=(1.0, 2.0, 3.0, 5.0)))
+    a1.yaxis.set_minor_locator(LogLocator(subs="all"))
+    a1.yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+    a1.yaxis.set_minor_formatter(FuncFormatter(lambda v, _: ""))
+    finite = [(s, c) for s, c in zip(hist.val_step, hist.val_cost, strict=True) if c == c]
+    if finite:
+        bs, bc = min(finite, key=lambda sc: sc[1])
+        a1.plot(
+            [bs], [bc], "*", color="C3", ms=12, zorder=5, label=f"best: step {bs}, J = {bc:.4g}"
+        )
+        a2.axvline(bs, color="C3", lw=0.8, ls="--")
     a1.legend()
     a1.grid(alpha=0.3)
     for k, (o, marker) in enumerate(zip(S.outputs, "os^v", strict=False)):
@@ -618,7 +631,8 @@ def run(args: argparse.Namespace, S) -> int:
     }
     print(f"initial gains: objective {J0_train:.4g} (train), {J0_val:.4g} (validation)", flush=True)
 
-    show = sys.stderr.isatty() or bool(os.environ.get("BSMC_PROGRESS"))
+    progress = cli.ProgressLine()
+    show = progress.enabled
     last_val: dict = {}
 
     def on_step(step: int, J: float, v: dict | None) -> None:
@@ -639,13 +653,10 @@ def run(args: argparse.Namespace, S) -> int:
             if last_val
             else ""
         )
-        end = "\n" if step == cfg.steps else "\r"
         of = f"{tuner.clock:.0f}/{cfg.budget:g} s" if cfg.budget else f"{step}/{cfg.steps}"
-        print(
-            f"\r[{bar:<24}] step {step} ({of}) {el:.0f} s | train {J:.4g}{val}",
-            end=end,
-            file=sys.stderr,
-            flush=True,
+        progress.show(
+            f"[{bar:<24}] step {step} ({of}) {el:.0f} s | train {J:.4g}{val}",
+            final=step == cfg.steps,
         )
 
     interrupted = False
@@ -664,7 +675,7 @@ def run(args: argparse.Namespace, S) -> int:
     except KeyboardInterrupt:
         interrupted = True
         result = None
-    if show:
+    if show and progress.tty:
         print(file=sys.stderr)
     if interrupted:
         where = f"; resume with --resume --checkpoint {args.checkpoint}" if args.checkpoint else ""

@@ -174,21 +174,16 @@ class Progress:
     def __init__(self, total: int, steps: int, show: bool = True) -> None:
         self.total, self.steps = total, steps
         self.t0 = time.perf_counter()
-        self.enabled = show and (sys.stderr.isatty() or bool(os.environ.get("BSMC_PROGRESS")))
+        self.line = common.ProgressLine(show)
 
     def __call__(self, done: int, total: int) -> None:
         common.check_interrupt()  # after each chunk: stop here if Ctrl-C was pressed
-        if not self.enabled:
-            return
         el = time.perf_counter() - self.t0
         bar = "#" * int(30 * done / total)
         rate = done * self.steps / el if el > 0 else 0.0
-        end = "\n" if done == total else "\r"
-        print(
-            f"\r[{bar:<30}] {done}/{total} scenarios, {el:.1f} s, {rate:.3g} scenario-steps/s",
-            end=end,
-            file=sys.stderr,
-            flush=True,
+        self.line.show(
+            f"[{bar:<30}] {done}/{total} scenarios, {el:.1f} s, {rate:.3g} scenario-steps/s",
+            final=done == total,
         )
 
 
@@ -322,6 +317,19 @@ def run(args: argparse.Namespace, system_cls: Any) -> int:
     steps = num_steps(args.T, args.dt)
     limits = common.limits_of(args, spec, S)
     scenarios = sample_scenarios(jax.random.key(args.seed), args.n, ranges, dtype=dtype)
+    (a_lo, a_hi), (on_lo, on_hi) = ranges.amplitude, ranges.t_on
+    if max(abs(a_lo), abs(a_hi)) > 0 and on_lo >= args.T:
+        print(
+            f"bsmc: warning: the sampled disturbances start at t_on in [{on_lo:g}, {on_hi:g}] s, "
+            f"past the horizon T = {args.T:g} s: none is simulated (only the transient is)",
+            file=sys.stderr,
+        )
+    elif max(abs(a_lo), abs(a_hi)) > 0 and on_hi >= args.T:
+        print(
+            f"bsmc: warning: some sampled disturbances start after the horizon "
+            f"(t_on up to {on_hi:g} s, T = {args.T:g} s)",
+            file=sys.stderr,
+        )
     common.check_interrupt()
     t0 = time.perf_counter()
     finished: list = []

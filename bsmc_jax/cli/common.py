@@ -309,6 +309,38 @@ def configure_host_devices() -> int | None:
     return n
 
 
+class ProgressLine:
+    """Progress on stderr: a bar redrawn in place on a terminal; elsewhere (a log file, a
+    pipe, a batch job) one full line every ``$BSMC_PROGRESS_EVERY`` seconds (default 10)
+    and at the end. ``$BSMC_PROGRESS=0`` turns it off, ``=1`` forces the in-place bar."""
+
+    def __init__(self, enabled: bool = True) -> None:
+        import sys
+
+        self.stream = sys.stderr
+        mode = os.environ.get("BSMC_PROGRESS", "")
+        self.enabled = enabled and mode != "0"
+        self.tty = mode == "1" or (mode == "" and self.stream.isatty())
+        try:
+            self.every = float(os.environ.get("BSMC_PROGRESS_EVERY", "10"))
+        except ValueError:
+            self.every = 10.0
+        self.last = -math.inf
+
+    def show(self, text: str, final: bool = False) -> None:
+        import time
+
+        if not self.enabled:
+            return
+        if self.tty:
+            print("\r" + text, end="\n" if final else "", file=self.stream, flush=True)
+            return
+        now = time.monotonic()
+        if final or now - self.last >= self.every:
+            self.last = now
+            print(text, file=self.stream, flush=True)
+
+
 def fmt(v: Any) -> str:
     v = float(v)
     if math.isnan(v):
@@ -355,6 +387,26 @@ def load_spec(args: argparse.Namespace, system_cls: Any) -> Any:
             f"(add --system {spec.system})"
         )
     return spec
+
+
+def warn_disturbance(t_on: float, t_off: float, T: float, what: str = "the disturbance") -> None:
+    """Warn (stderr) when a disturbance window ``[t_on, t_off]`` lies outside ``[0, T)``."""
+    import sys
+
+    if not math.isfinite(t_on):
+        return
+    if t_on >= T:
+        print(
+            f"bsmc: warning: {what} acts on [{t_on:g}, {t_off:g}] s, past the horizon "
+            f"T = {T:g} s: it is not simulated",
+            file=sys.stderr,
+        )
+    elif t_off > T:
+        print(
+            f"bsmc: warning: {what} acts on [{t_on:g}, {t_off:g}] s; the horizon T = {T:g} s "
+            "ends before it does (no recovery is measured)",
+            file=sys.stderr,
+        )
 
 
 def gains_source(args: argparse.Namespace, spec: Any) -> str:

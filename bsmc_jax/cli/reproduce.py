@@ -200,11 +200,28 @@ def _figures(runs: list[Run], disturbance: tuple[float, float]) -> dict[str, byt
         ax.plot(r.traj.t, r.traj.u, styles[r.name], label=LABELS[r.name], **kw)
     ax.set_xlabel("time t [s]")
     ax.set_ylabel("control input u [N]")
-    ax.set_title("Fig. 4: control input (inset: 50 ms after the disturbance starts)")
+    inside = t_on + 0.05 <= T
+    where = (
+        f"the 50 ms after the disturbance starts at {t_on:g} s"
+        if inside
+        else f"the first 50 ms; the disturbance at {t_on:g} s lies past T = {T:g} s"
+    )
+    ax.set_title(f"Fig. 4: control input (inset: {where})", fontsize=10)
+    # SMC's chattering band would hide the others: the axis follows the other controllers
+    # (its band is drawn faint and clipped at the frame; the inset shows it whole).
+    others = [np.asarray(r.traj.u) for r in runs if r.name != "smc"]
+    if others and any(r.name == "smc" for r in runs):
+        lo_, hi_ = (np.percentile(np.concatenate(others), q) for q in (0.1, 99.9))
+        span = hi_ - lo_ + 1e-9
+        ax.set_ylim(lo_ - 0.4 * span, hi_ + 0.4 * span)
+        for line in ax.get_lines():
+            if line.get_label() == LABELS["smc"]:
+                line.set_alpha(0.35)
+                line.set_label(LABELS["smc"] + " (chattering; clipped)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="lower right")
     # Zoom on a switching interval: 50 ms after the disturbance starts (or at the start).
-    z0 = t_on if t_on + 0.05 <= T else 0.0
+    z0 = t_on if inside else 0.0
     z1 = min(z0 + 0.05, T)
     ins = inset_axes(ax, width="38%", height="38%", loc="upper right", borderpad=1.0)
     lo, hi = np.inf, -np.inf
@@ -271,6 +288,11 @@ def reproduce(
     runs = run_all(names, tuned_spec, theta0=theta0, T=T, dt=dt)
     files = _figures(runs, (20.0, 30.0))
     note = NOTE.replace("at the stated step", f"at dt = {dt:g} s, T = {T:g} s")
+    if T <= 20.0:
+        note = note.replace(
+            "0.3 cos t N on [20, 30] s)",
+            f"the paper's 0.3 cos t N on [20, 30] s lies past T = {T:g} s and was not simulated)",
+        )
     files["table2.md"] = table_markdown(runs, note).encode("utf-8")
     files["table2.csv"] = table_csv(runs).encode("utf-8")
     written = {}
@@ -339,6 +361,7 @@ def run(args: Any, system_cls: Any) -> int:
         raise BadInput(str(e)) from None
     if not abs(args.theta0) < 1.4:
         raise BadInput(f"--theta0 {args.theta0}: must satisfy |theta0| < 1.4 rad")
+    common.warn_disturbance(20.0, 30.0, args.T, "the paper's 0.3 cos t N")
     spec = None
     from ..io.gains_file import GainsFileError, load_gains_file
 

@@ -168,6 +168,16 @@ def plot_bytes(traj: Any, scenario: Any, title: str, fmt: str, system: Any) -> b
         for ax in axes:
             ax.axvspan(t_on, min(t_off, t[-1]), color="0.9", zorder=0)
         axes[0].text(t_on, axes[0].get_ylim()[1], " disturbance", va="top", fontsize=8)
+    if bool(traj.diverged):
+        # The state is frozen after divergence: grey that part out and say so, and let the
+        # time axis end shortly after, so that the frozen state does not pass for a rest.
+        td = float(traj.t_diverged)
+        for ax in axes:
+            ax.axvline(td, color="C3", lw=1.0)
+            ax.axvspan(td, t[-1], color="C3", alpha=0.08, zorder=0)
+            ax.set_xlim(0.0, min(t[-1], max(2.0 * td, td + 1.0)))
+        axes[0].text(td, axes[0].get_ylim()[1], f" diverged at {td:.3g} s (state frozen)",
+                     va="top", fontsize=8, color="C3")  # fmt: skip
     for ax in axes:
         ax.grid(alpha=0.3)
     fig.suptitle(title, fontsize=10)
@@ -314,6 +324,10 @@ def run(args: argparse.Namespace, system_cls: Any) -> int:
             raise BadInput(f"--replay {args.replay}: {e}") from None
     else:
         scenario = Scenario.default_for(S, disturbance, x0=np.asarray(x0, np.float64))
+    if float(np.asarray(scenario.amplitude)) != 0.0:
+        common.warn_disturbance(
+            float(np.asarray(scenario.t_on)), float(np.asarray(scenario.t_off)), args.T
+        )
     scenario = jax.tree.map(
         lambda v: v if v.dtype == np.uint32 else jnp.asarray(v, dtype=dtype),
         jax.tree.map(np.asarray, scenario),
