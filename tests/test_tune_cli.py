@@ -44,7 +44,8 @@ def _run(args, cwd):
 @pytest.fixture(scope="module")
 def tuned(tmp_path_factory):
     d = tmp_path_factory.mktemp("tune")
-    res = _run(["tune", *TINY, "--out", "g.json", "--plot", "curve.png", "--seed", "5"], d)
+    args = [*TINY, "--knots", "1", "--out", "g.json", "--plot", "curve.png", "--seed", "5"]
+    res = _run(["tune", *args], d)
     return d, res
 
 

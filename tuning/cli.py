@@ -22,7 +22,6 @@ from bsmc_jax.cli import common as cli
 from bsmc_jax.cli.common import BadInput
 
 DEFAULT_OUT = "gains.json"
-DEFAULT_METHOD = "gradient"
 _OTHER_OBJECTIVE_KEYS = {
     "energy": "w_energy",
     "tv": "w_tv",
@@ -41,7 +40,19 @@ def add_parser(sub, S) -> None:
     """Add the ``tune`` sub-command for system class ``S`` to ``bsmc``'s sub-parsers."""
     import types
 
-    from .defaults import BOUNDS_HIGH, BOUNDS_LOW, METHODS, OPTIMIZERS, SCHEDULES, TUNE
+    from .defaults import (
+        BOUNDS_HIGH,
+        BOUNDS_LOW,
+        CLI_FALLBACK_METHOD,
+        CLI_KNOTS,
+        CLI_METHOD,
+        METHODS,
+        OPTIMIZERS,
+        SCHEDULED_LR,
+        SCHEDULED_SMOOTH,
+        SCHEDULES,
+        TUNE,
+    )
 
     d = types.SimpleNamespace(
         **vars(TUNE),
@@ -127,25 +138,26 @@ def add_parser(sub, S) -> None:
     o.add_argument(
         "--method",
         choices=METHODS,
-        default=d.method,
-        help=f"gradient (an optax optimizer, --optimizer), lbfgs, cmaes (CMA-ES, needs the "
-        f"cmaes extra) or hybrid (CMA-ES on constant gains for a third of the run, then "
-        f"gradient on the schedule) ({d.method})",
+        default=None,
+        help="gradient (an optax optimizer, --optimizer), lbfgs, cmaes (CMA-ES) or hybrid "
+        "(CMA-ES on constant gains for a third of the run, then gradient on the schedule); "
+        f"cmaes and hybrid need the cmaes package (default {CLI_METHOD}; "
+        f"{CLI_FALLBACK_METHOD} with --checkpoint, --restarts or without the cmaes package)",
     )
     o.add_argument(
         "--knots",
         type=cli.positive_int("--knots"),
-        default=d.knots,
+        default=CLI_KNOTS,
         help=f"gains scheduled on |{S.schedule_variable}| with K knots evenly spaced on "
         f"[0, {S.schedule_span:g}] {S.state_units[S.state_names.index(S.schedule_variable)]}; "
-        f"1 = constant gains ({d.knots})",
+        f"1 = constant gains ({CLI_KNOTS})",
     )
     o.add_argument(
         "--smooth",
         type=cli.finite("--smooth"),
         default=None,
         help="weight of the schedule's knot-to-knot roughness in the gradient methods' cost "
-        "(default 0)",
+        f"({SCHEDULED_SMOOTH:g} with knots, 0 for constant gains)",
     )
     o.add_argument(
         "--budget",
@@ -175,8 +187,9 @@ def add_parser(sub, S) -> None:
     o.add_argument(
         "--lr",
         type=cli.finite("--lr"),
-        default=d.lr,
-        help=f"learning rate, in the reparameterised gains ({d.lr:g})",
+        default=None,
+        help=f"learning rate, in the reparameterised gains ({SCHEDULED_LR:g} with knots, "
+        f"{d.lr:g} for constant gains)",
     )
     o.add_argument(
         "--optimizer",
@@ -463,9 +476,20 @@ def run(args: argparse.Namespace, S) -> int:
         raise BadInput(f"--steps must be > 0, got {args.steps}")
     if args.budget is not None and args.budget <= 0:
         raise BadInput(f"--budget must be > 0 seconds, got {args.budget:g}")
-    if args.method in ("cmaes", "hybrid"):
-        import importlib.util
+    import importlib.util
 
+    from .defaults import CLI_FALLBACK_METHOD, CLI_METHOD
+
+    fallback = None
+    if args.method is None:
+        args.method = CLI_METHOD
+        if args.checkpoint or args.restarts > 1:
+            # Checkpoints and restarts are the gradient methods'.
+            args.method = CLI_FALLBACK_METHOD
+            fallback = "with --checkpoint" if args.checkpoint else "with --restarts"
+        elif CLI_METHOD in ("cmaes", "hybrid") and importlib.util.find_spec("cmaes") is None:
+            args.method, fallback = CLI_FALLBACK_METHOD, "without the cmaes package"
+    elif args.method in ("cmaes", "hybrid"):
         if importlib.util.find_spec("cmaes") is None:
             raise BadInput(
                 f"--method {args.method} needs the 'cmaes' package: pip install 'bsmc_jax[cmaes]'"
@@ -511,6 +535,7 @@ def run(args: argparse.Namespace, S) -> int:
 
     import numpy as np
 
+    from .defaults import SCHEDULED_LR, SCHEDULED_SMOOTH, TUNE
     from .tuner import Bounds, TuneConfig, TuneError, check_checkpoint
 
     d = Bounds()
@@ -553,9 +578,13 @@ def run(args: argparse.Namespace, S) -> int:
             budget=args.budget,
             popsize=args.popsize,
             warm_T=args.warm_start,
-            smooth=args.smooth if args.smooth is not None else 0.0,
+            smooth=(
+                args.smooth
+                if args.smooth is not None
+                else (0.0 if args.knots == 1 else SCHEDULED_SMOOTH)
+            ),
             schedule_variable=getattr(spec.gains, "variable", None),
-            lr=args.lr,
+            lr=args.lr if args.lr is not None else (TUNE.lr if args.knots == 1 else SCHEDULED_LR),
             optimizer=args.optimizer,
             schedule=args.schedule,
             clip=args.clip,
@@ -615,8 +644,14 @@ def run(args: argparse.Namespace, S) -> int:
         "cmaes": "CMA-ES (cmaes)",
         "hybrid": f"hybrid: CMA-ES on constant gains, then {cfg.optimizer} on the schedule",
     }[cfg.method]
-    if args.method == DEFAULT_METHOD and "--method" not in " ".join(argv):
-        how += " — the default, best for the default settings in experiments/bench_tuners.py"
+    if fallback:
+        hint = ": pip install 'bsmc_jax[cmaes]'" if "cmaes" in fallback else ""
+        how += (
+            f" — the default {fallback} ({CLI_METHOD} did better in "
+            f"experiments/bench_tuners.py{hint})"
+        )
+    elif not cli.given(args, "--method"):
+        how += " — the default, best at the default settings in experiments/bench_tuners.py"
     limit = f"{cfg.budget:g} s budget" if cfg.budget is not None else f"{cfg.steps} steps"
     print(
         f"bsmc tune: {cfg.n_train} training + {cfg.n_val} validation scenarios, T = {cfg.T:g} s, "

@@ -17,6 +17,17 @@ GAIN_NAMES = tuple(f"eta{i}" for i in range(1, 5)) + tuple(f"gamma{i}" for i in 
 BOUNDS_LOW = (0.1,) * 4 + (1e-4,) * 4
 BOUNDS_HIGH = (25.0,) * 4 + (0.5,) * 4
 
+#: ``bsmc tune``'s default number of knots (the library's ``TuneConfig`` defaults to 1,
+#: constant gains), and the learning rate and roughness weight it uses for a schedule.
+CLI_KNOTS = 16
+#: ``bsmc tune``'s default method: the best at the default settings in
+#: ``experiments/bench_tuners.py`` (docs/tuning.md); without the ``cmaes`` package it falls
+#: back to the gradient method, and says so.
+CLI_METHOD = "hybrid"
+CLI_FALLBACK_METHOD = "gradient"
+SCHEDULED_LR = 0.1
+SCHEDULED_SMOOTH = 3.0
+
 #: Defaults of ``bsmc tune`` (and of ``TuneConfig``), read as attributes.
 TUNE = types.SimpleNamespace(
     n_train=32,

@@ -45,6 +45,8 @@ class Settling(NamedTuple):
 
 
 def settling_init(dtype, soft: bool = False) -> Settling:
+    """An empty settling accumulator (nothing seen yet) in ``dtype``; ``soft`` also keeps the
+    differentiable surrogate's running sum."""
     return Settling(
         any_out=jnp.array(False),
         t_after_out=jnp.zeros((), dtype),
@@ -99,6 +101,7 @@ class InputAccumulator(NamedTuple):
 
 
 def input_init(dtype) -> InputAccumulator:
+    """An empty input accumulator (energy, max |u|, total variation all 0) in ``dtype``."""
     zero = jnp.zeros((), dtype)
     return InputAccumulator(energy=zero, max_abs_u=zero, tv=zero, u_prev=zero)
 
@@ -116,4 +119,5 @@ def input_update(
 
 
 def input_readout(acc: InputAccumulator) -> InputMetrics:
+    """The :class:`InputMetrics` an input accumulator has gathered."""
     return InputMetrics(energy=acc.energy, max_abs_u=acc.max_abs_u, total_variation=acc.tv)
