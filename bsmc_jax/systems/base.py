@@ -43,30 +43,10 @@ from .catalog import SystemInfo
 class System(SystemInfo, abc.ABC):
     """A system the BSMC law can control, and the pipeline can simulate, measure and tune.
 
-    Subclasses are registered frozen dataclasses with one field, ``params``; the class
-    attributes below describe them. Methods are written for one state (shape ``(n,)``);
-    batch with ``jax.vmap``.
-
-    Class attributes:
-        name: the system's name (``--system``, the gains file's ``"system"`` field).
-        title: words for headers, e.g. ``"cart-pendulum"``.
-        state_names, state_units: one per state; CSV columns and CLI options follow them.
-        input_name, input_unit: the actuator input, e.g. ``("u", "N")``.
-        outputs: the :class:`Output` s metrics are computed for (first = the primary one).
-        errors: the :class:`ParamError` s scenarios may apply.
-        param_names: the parameters written to the gains file's ``plant`` block.
-        bounds: default divergence bound per state (``|x_i| ≥ bound`` diverges; ``inf`` none).
-        domain: per state, the open interval ``(lo, hi)`` where the law is defined.
-        default_x0: the default initial state.
-        disturbances: named disturbance presets; the first is the default.
-        default_eta, default_gamma: default gains.
-        default_variant: default law variant.
-        ranges: default sampling ranges of the system-specific scenario fields and of the
-            disturbance force (names as in ``ScenarioRanges``).
-        lqr_q, lqr_r: default LQR weights (state and input).
-        tune_u_max: actuator limit ``bsmc tune`` assumes by default [input unit].
-        schedule_variable: the state scheduled gains follow by default (the unactuated
-            coordinate), and ``schedule_span`` the largest ``|x|`` its knots reach by default.
+    Subclasses are registered frozen dataclasses with one field, ``params``; their class
+    attributes (names, units, outputs, bounds, defaults) come from a
+    :class:`~bsmc_jax.systems.catalog.SystemInfo` subclass, which lists them. Methods are
+    written for one state (shape ``(n,)``); batch with ``jax.vmap``.
     """
 
     params: Any

@@ -78,11 +78,8 @@ NO_DISTURBANCE = Disturbance()
 
 
 class SystemInfo:
-    """A system the BSMC law can control, and the pipeline can simulate, measure and tune.
-
-    Subclasses are registered frozen dataclasses with one field, ``params``; the class
-    attributes below describe them. Methods are written for one state (shape ``(n,)``);
-    batch with ``jax.vmap``.
+    """What the pipeline knows about a system besides its model: the class attributes below,
+    plain Python. Each :class:`~bsmc_jax.System` inherits them from its ``…Info`` class.
 
     Class attributes:
         name: the system's name (``--system``, the gains file's ``"system"`` field).
