@@ -249,6 +249,21 @@ def test_every_method_runs_and_keeps_the_best_validated_gains(method):
     assert res.best_val_cost <= res.history.val_cost[0]
 
 
+def test_a_schedule_with_equal_rows_is_the_constant_law_bit_for_bit():
+    """A schedule at its starting point (the same gains at every knot) is exactly the
+    constant law, so the tuner's start scores the same whatever K."""
+    for name in SYSTEMS:
+        system = get_system(name)
+        const = BSMC.for_system(system)
+        span = system.schedule_span
+        g = ScheduledGains.constant(const.gains, system.schedule_variable, np.linspace(0, span, 16))
+        sched = BSMC.for_system(system, gains=g)
+        for x in _random_states(system, 40, np.random.default_rng(6)):
+            np.testing.assert_array_equal(
+                np.asarray(sched(jnp.asarray(x), 0.0).u), np.asarray(const(jnp.asarray(x), 0.0).u)
+            )
+
+
 def test_scheduled_controller_runs_in_a_batch_scenario():
     """A scheduled controller simulates like a constant one (and jit/vmap see a pytree)."""
     system = get_system("cart-pole")

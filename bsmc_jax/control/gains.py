@@ -123,7 +123,9 @@ class ScheduledGains:
         if eta.shape[0] == 1:
             return Gains(eta=eta[0], gamma=gamma[0])
         w = hat_weights(jnp.abs(value), jnp.asarray(self.knots, eta.dtype))
-        return Gains(eta=w @ eta, gamma=w @ gamma)
+        # Offsets from the first knot's gains: a schedule whose rows are all equal gives
+        # exactly those gains (Σ w = 1 holds only to rounding).
+        return Gains(eta=eta[0] + w @ (eta - eta[0]), gamma=gamma[0] + w @ (gamma - gamma[0]))
 
 
 def hat_weights(v: Array, knots: Array) -> Array:
