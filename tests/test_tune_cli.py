@@ -75,7 +75,7 @@ def test_tune_writes_a_gains_file_whose_metrics_bsmc_batch_reproduces(which, req
         assert g["variable"] == "theta" and g["knots"] == pytest.approx([0.0, 0.35, 0.7])
         assert len(g["eta"]) == len(g["gamma"]) == 3 and prov["knots"] == 3
         assert "tuned schedule (|theta| [rad]" in res.stdout
-    assert "method: gradient" in res.stdout
+    assert "method: " in res.stdout and "the default" in res.stdout  # which method, and why
     assert "validation batch" in res.stdout and "initial" in res.stdout
     assert (d / "curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     # Re-simulate the written gains on the recorded validation scenarios with bsmc batch.

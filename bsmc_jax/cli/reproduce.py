@@ -361,7 +361,6 @@ def run(args: Any, system_cls: Any) -> int:
         raise BadInput(str(e)) from None
     if not abs(args.theta0) < 1.4:
         raise BadInput(f"--theta0 {args.theta0}: must satisfy |theta0| < 1.4 rad")
-    common.warn_disturbance(20.0, 30.0, args.T, "the paper's 0.3 cos t N")
     spec = None
     from ..io.gains_file import GainsFileError, load_gains_file
 
@@ -372,6 +371,7 @@ def run(args: Any, system_cls: Any) -> int:
             raise BadInput(str(e)) from None
         if spec.system != "cart-pole":
             raise BadInput(f"gains file {args.gains} is for {spec.system}, not the cart-pole")
+    common.warn_disturbance(20.0, 30.0, args.T, "the paper's 0.3 cos t N")  # input is valid
     outdir.mkdir(exist_ok=True)
     if "bsmc_tuned" in names and spec is None:
         from .main import main

@@ -213,6 +213,7 @@ def _replay_settings(args: argparse.Namespace, S: Any) -> Any:
 
     from ..io.gains_file import GainsFileError, parse_gains_json
 
+    _replay_row(args.replay, args.id)  # the CSV and its row first: their errors come first
     path = common.settings_path(args.replay)
     try:
         settings = json.loads(path.read_text(encoding="utf-8"))
