@@ -583,29 +583,25 @@ class Tuner:
             "evaluate": jax.jit(evaluate),
         }
 
-    def _call(self, name: str, *args):
-        """Run ``name`` compiled ahead of time for these arguments' shapes (compiling it the
-        first time, timed into :attr:`compile_s`)."""
-        key = (name, jax.tree.structure(args), tuple(
-            (np.shape(a), jnp.asarray(a).dtype) for a in jax.tree.leaves(args)
-        ))  # fmt: skip
+    def _compiled_for(self, name: str, args: tuple):
+        """``name`` compiled ahead of time for these arguments' shapes (compiled the first
+        time, timed into :attr:`compile_s`)."""
+        leaves = tuple((np.shape(a), jnp.asarray(a).dtype) for a in jax.tree.leaves(args))
+        key = (name, jax.tree.structure(args), leaves)
         fn = self._compiled.get(key)
         if fn is None:
             t0 = time.perf_counter()
             fn = self._jitted[name].lower(*args).compile()
             self.compile_s += time.perf_counter() - t0
             self._compiled[key] = fn
-        return fn(*args)
+        return fn
+
+    def _call(self, name: str, *args):
+        return self._compiled_for(name, args)(*args)
 
     def compile(self, name: str, *args) -> None:
         """Compile ``name`` for these arguments without running it."""
-        key = (name, jax.tree.structure(args), tuple(
-            (np.shape(a), jnp.asarray(a).dtype) for a in jax.tree.leaves(args)
-        ))  # fmt: skip
-        if key not in self._compiled:
-            t0 = time.perf_counter()
-            self._compiled[key] = self._jitted[name].lower(*args).compile()
-            self.compile_s += time.perf_counter() - t0
+        self._compiled_for(name, args)
 
     def step(self, state: TrainState, train, lr=None):
         """One first-order step of every start; ``lr`` defaults to the configured rate."""
