@@ -51,7 +51,7 @@ def main() -> None:
         t0 = time.perf_counter()
         res = subprocess.run(cmd, shell=True, cwd=clone, env=env, capture_output=True, text=True)
         dt = time.perf_counter() - t0
-        tail = (res.stdout + res.stderr).strip().splitlines()[-3:]
+        tail = res.stdout.strip().splitlines()[-3:] or res.stderr.strip().splitlines()[-3:]
         print(f"\n$ {cmd}\n  exit {res.returncode} after {dt:.0f} s ({dt / 60:.1f} min)")
         for line in tail:
             print(f"  | {line}")

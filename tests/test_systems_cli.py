@@ -45,7 +45,8 @@ def test_batch_and_tune_round_trip(tmp_path, capsys, name):
     recorded validation scenarios reproduces its recorded validation metrics."""
     g = tmp_path / "g.json"
     rc = main(["tune", "--system", name, "--T", "1", "--dt", "0.01", "--steps", "1",
-               "--train", "2", "--val", "3", "--out", str(g)])  # fmt: skip
+               "--train", "2", "--val", "3", "--knots", "2", "--method", "gradient",
+               "--out", str(g)])  # fmt: skip
     assert rc == 0
     doc = json.loads(g.read_text())
     assert doc["schema"] == "bsmc-gains/2" and doc["system"] == name

@@ -44,7 +44,8 @@ def _run(args, cwd):
 @pytest.fixture(scope="module")
 def tuned(tmp_path_factory):
     d = tmp_path_factory.mktemp("tune")
-    args = [*TINY, "--knots", "1", "--out", "g.json", "--plot", "curve.png", "--seed", "5"]
+    args = [*TINY, "--knots", "1", "--method", "gradient", "--out", "g.json", "--plot",
+            "curve.png", "--seed", "5"]  # fmt: skip
     res = _run(["tune", *args], d)
     return d, res
 
@@ -75,7 +76,10 @@ def test_tune_writes_a_gains_file_whose_metrics_bsmc_batch_reproduces(which, req
         assert g["variable"] == "theta" and g["knots"] == pytest.approx([0.0, 0.35, 0.7])
         assert len(g["eta"]) == len(g["gamma"]) == 3 and prov["knots"] == 3
         assert "tuned schedule (|theta| [rad]" in res.stdout
-    assert "method: " in res.stdout and "the default" in res.stdout  # which method, and why
+    if which == "constant":
+        assert "method: gradient (adam, lr 0.03" in res.stdout
+    else:  # the default method, and why it is the default
+        assert "method: hybrid" in res.stdout and "the default" in res.stdout
     assert "validation batch" in res.stdout and "initial" in res.stdout
     assert (d / "curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     # Re-simulate the written gains on the recorded validation scenarios with bsmc batch.
