@@ -15,7 +15,7 @@ from bsmc_jax import GainsFile, get_system, save_gains_file  # noqa: E402
 from tuning.tuner import TuneConfig, tune  # noqa: E402
 
 cfg = TuneConfig.for_system(
-    "cart-pole", n_train=8, n_val=16, T=6.0, dt=5e-3, steps=10, val_every=5, lr=0.05
+    "cart-pole", n_train=8, n_val=16, T=4.0, dt=1e-2, steps=6, val_every=3, lr=0.05
 )
 result = tune(cfg)
 print(f"validation objective {result.history.val_cost[0]:.3f} -> {result.best_val_cost:.3f}")

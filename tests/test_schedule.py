@@ -239,7 +239,7 @@ def test_the_budget_is_respected_within_one_step():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("method", ["lbfgs", "cmaes", "hybrid"])
+@pytest.mark.parametrize("method", ["lbfgs", "cmaes"])  # hybrid: the tune CLI's default test
 def test_every_method_runs_and_keeps_the_best_validated_gains(method):
     if method in ("cmaes", "hybrid"):
         pytest.importorskip("cmaes", reason="CMA-ES needs the cmaes extra")
