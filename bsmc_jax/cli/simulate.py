@@ -213,7 +213,6 @@ def _replay_settings(args: argparse.Namespace, S: Any) -> Any:
 
     from ..io.gains_file import GainsFileError, parse_gains_json
 
-    _replay_row(args.replay, args.id)  # the CSV and its row first: their errors come first
     path = common.settings_path(args.replay)
     try:
         settings = json.loads(path.read_text(encoding="utf-8"))
@@ -266,12 +265,12 @@ def _replay_settings(args: argparse.Namespace, S: Any) -> Any:
 
 def run(args: argparse.Namespace, system_cls: Any) -> int:
     S = system_cls
-    replay_spec = None
+    replay_spec = replay = None
     if args.replay is not None and args.id is not None:
+        replay = _replay_row(args.replay, args.id)  # the CSV's errors before the settings'
         replay_spec = _replay_settings(args, S)
     common.check_limits_args(args, S)
     x0_keys = [f"x0_{s}" for s in S.state_names]
-    replay = None
     if args.replay is not None or args.id is not None:
         if args.replay is None or args.id is None:
             raise BadInput("--replay and --id go together")
@@ -279,7 +278,6 @@ def run(args: argparse.Namespace, system_cls: Any) -> int:
         if given:
             opt = state_option(given[0][3:]) + "0" if given[0] != "disturbance" else "--disturbance"
             raise BadInput(f"--replay sets the whole scenario; drop {opt}")
-        replay = _replay_row(args.replay, args.id)
         x0 = [replay.get(f"{s}0", math.nan) for s in S.state_names]
         disturbance = f"replay of {args.replay} id {args.id}"
     else:
