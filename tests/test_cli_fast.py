@@ -3,6 +3,7 @@ JAX; every ``--help`` ends with examples that parse; a mistyped option gets a su
 
 from __future__ import annotations
 
+import json
 import os
 import shlex
 import subprocess
@@ -40,6 +41,45 @@ def test_help_version_and_option_errors_do_not_import_jax():
         "    assert main(argv) == 2\n"
         "assert 'jax' not in sys.modules, 'jax was imported'\n"
         "assert 'optax' not in sys.modules and 'matplotlib' not in sys.modules\n"
+    )
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+
+
+def test_errors_in_input_files_and_settings_are_found_without_jax(tmp_path):
+    # Every error that needs no computation is answered before JAX is imported: bad gains,
+    # ranges and replay files, a file for another system, impossible tuning settings.
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"schema": "bsmc-gains/2", "system": "cart-pole"}')
+    ranges = tmp_path / "ranges.json"
+    ranges.write_text('{"theta0": [0.2, 0.1]}')
+    rows = tmp_path / "rows.csv"
+    rows.write_text("a,b\n1,2\n")
+    crane = os.path.join(os.path.dirname(__file__), "..", "docs", "crane_gains.json")
+    cases = [
+        (["simulate", "--gains", str(bad)], "missing field 'gains'"),
+        (["batch", "--gains", str(tmp_path / "none.json")], "cannot read"),
+        (["batch", "--ranges", str(ranges)], "low 0.2 > high 0.1"),
+        (["simulate", "--gains", crane], "is for the crane system"),
+        (["simulate", "--replay", str(rows), "--id", "1"], "no 'id' column"),
+        (["reproduce", "--outdir", str(tmp_path), "--gains", str(bad)], "missing field"),
+        (["tune", "--init", str(bad)], "--init: gains file"),
+        (["tune", "--warm-start", "50"], "warm-start horizon"),
+        (["tune", "--method", "cmaes", "--popsize", "1"], "popsize"),
+        (["simulate", "--T", "1", "--dt", "0.3"], "not a whole number of steps"),
+        (["simulate", "--theta0", "2"], "outside the controller's domain"),
+    ]
+    code = (
+        "import sys, io, contextlib, json\n"
+        "from bsmc_jax.cli.main import main\n"
+        f"cases = {json.dumps(cases)}\n"
+        "for argv, words in cases:\n"
+        "    err = io.StringIO()\n"
+        "    with contextlib.redirect_stderr(err):\n"
+        "        rc = main(argv)\n"
+        "    assert rc == 2 and words in err.getvalue(), (argv, rc, err.getvalue())\n"
+        "    assert len(err.getvalue().splitlines()) == 1, err.getvalue()\n"
+        "assert 'jax' not in sys.modules, 'jax was imported'\n"
     )
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert res.returncode == 0, res.stderr

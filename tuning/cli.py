@@ -16,10 +16,14 @@ import sys
 import time
 from pathlib import Path
 from types import SimpleNamespace
-from typing import Any
+from typing import Any, NamedTuple
+
+import numpy as np
 
 from bsmc_jax.cli import common as cli
 from bsmc_jax.cli.common import BadInput
+from bsmc_jax.io.gains_doc import RawGains
+from bsmc_jax.systems.catalog import TABLE1_ETA, TABLE1_GAMMA
 
 DEFAULT_OUT = "gains.json"
 _OTHER_OBJECTIVE_KEYS = {
@@ -273,7 +277,7 @@ def add_parser(sub, S) -> None:
 
 
 def _parse_objective(text: str, aggregate: str, S) -> Any:
-    from .objective import Objective
+    from .config import Objective
 
     states = _output_states(S)
     weights = [1.0] * len(states)
@@ -314,16 +318,23 @@ def _parse_objective(text: str, aggregate: str, S) -> Any:
         raise BadInput(f"--objective: {e}") from None
 
 
+class _Start(NamedTuple):
+    """Where ``--init default`` and ``--init paper`` start (what a gains file would hold)."""
+
+    gains: RawGains
+    variant: str
+    switching: str = "tanh"
+    epsilon: float = 0.01
+    u_max: float = math.inf
+
+
 def _init_rows(gains, knots: int, S) -> tuple:
     """The start gains for ``knots`` knots: 8 numbers (constant gains), or one row per knot
-    read off a scheduled file's schedule at the tuner's knots."""
-    import numpy as np
-
-    from bsmc_jax import ScheduledGains
-
-    if not isinstance(gains, ScheduledGains):
+    read off a scheduled file's schedule at the tuner's knots (``gains``: anything with
+    ``eta`` and ``gamma``, and ``variable`` and ``knots`` when scheduled)."""
+    if getattr(gains, "knots", None) is None:
         return tuple(np.concatenate([gains.eta, gains.gamma]).tolist())
-    from .tuner import TuneConfig
+    from .config import TuneConfig
 
     at = TuneConfig.for_system(S.name, knots=knots, schedule_variable=gains.variable).knot_values
     cols = np.concatenate([np.asarray(gains.eta), np.asarray(gains.gamma)], axis=1)
@@ -467,9 +478,16 @@ def _plot_bytes(hist, fmt: str, S, gains=None, variable: str | None = None) -> b
     return buf.getvalue()
 
 
-def run(args: argparse.Namespace, S) -> int:
-    """Execute ``bsmc tune`` for system class ``S``."""
-    argv = list(sys.argv)
+class _Prepared(NamedTuple):
+    cfg: Any  # tuning.config.TuneConfig
+    out: Path
+    plot: Path | None
+    fallback: str | None  # why the default method fell back to gradient, if it did
+
+
+def check(args: argparse.Namespace, S) -> _Prepared:
+    """Every check of the options and input files and the whole tuning configuration, without
+    JAX (``S`` may be the system's metadata class). ``args`` is not changed."""
     out = cli.check_output(args.out, "--out", (".json",))
     plot = cli.check_output(args.plot, "--plot", cli.PLOT_FORMATS)
     if args.steps is not None and args.steps <= 0:
@@ -480,21 +498,21 @@ def run(args: argparse.Namespace, S) -> int:
 
     from .defaults import CLI_FALLBACK_METHOD, CLI_METHOD
 
-    fallback = None
-    if args.method is None:
-        args.method = CLI_METHOD
+    fallback, method = None, args.method
+    if method is None:
+        method = CLI_METHOD
         if args.checkpoint or args.restarts > 1:
             # Checkpoints and restarts are the gradient methods'.
-            args.method = CLI_FALLBACK_METHOD
+            method = CLI_FALLBACK_METHOD
             fallback = "with --checkpoint" if args.checkpoint else "with --restarts"
         elif CLI_METHOD in ("cmaes", "hybrid") and importlib.util.find_spec("cmaes") is None:
-            args.method, fallback = CLI_FALLBACK_METHOD, "without the cmaes package"
-    elif args.method in ("cmaes", "hybrid"):
+            method, fallback = CLI_FALLBACK_METHOD, "without the cmaes package"
+    elif method in ("cmaes", "hybrid"):
         if importlib.util.find_spec("cmaes") is None:
             raise BadInput(
-                f"--method {args.method} needs the 'cmaes' package: pip install 'bsmc_jax[cmaes]'"
+                f"--method {method} needs the 'cmaes' package: pip install 'bsmc_jax[cmaes]'"
             )
-    if args.checkpoint and (args.budget is not None or args.method in ("cmaes", "hybrid")):
+    if args.checkpoint and (args.budget is not None or method in ("cmaes", "hybrid")):
         raise BadInput(
             "--checkpoint works with --method gradient or lbfgs counted in --steps, "
             "not with --budget or CMA-ES"
@@ -512,31 +530,20 @@ def run(args: argparse.Namespace, S) -> int:
             raise BadInput(f"--checkpoint {ck}: folder {ck.parent} does not exist")
     cli.check_limits_args(args, S)
 
-    from bsmc_jax import GainsFile, GainsFileError, load_gains_file
-
     if args.init == "default":
-        spec = GainsFile.for_system(S())
+        spec = _Start(RawGains(np.array(S.default_eta), np.array(S.default_gamma)),
+                      S.default_variant)  # fmt: skip
     elif args.init == "paper":
         if S.name != "cart-pole":
             raise BadInput(f"--init paper: Table 1 is the cart-pendulum's, not the {S.name}'s")
-        spec = GainsFile()
+        spec = _Start(RawGains(np.array(TABLE1_ETA), np.array(TABLE1_GAMMA)), "paper")
     else:
-        try:
-            spec = load_gains_file(args.init)
-        except GainsFileError as e:
-            raise BadInput(f"--init: {e}") from None
-        if spec.system != S.name:
-            raise BadInput(
-                f"--init: gains file {args.init} is for the {spec.system} system, not "
-                f"{S.name} (add --system {spec.system})"
-            )
+        spec = cli.check_gains(args, S, "--init")
     ranges = cli.load_ranges(args, S)
     objective = _parse_objective(args.objective, args.aggregate, S)
 
-    import numpy as np
-
+    from .config import Bounds, TuneConfig, TuneError
     from .defaults import SCHEDULED_LR, SCHEDULED_SMOOTH, TUNE
-    from .tuner import Bounds, TuneConfig, TuneError, check_checkpoint
 
     d = Bounds()
     lo, hi = list(d.low), list(d.high)
@@ -574,7 +581,7 @@ def run(args: argparse.Namespace, S) -> int:
             mode=args.mode,
             steps=steps,
             knots=args.knots,
-            method=args.method,
+            method=method,
             budget=args.budget,
             popsize=args.popsize,
             warm_T=args.warm_start,
@@ -595,10 +602,22 @@ def run(args: argparse.Namespace, S) -> int:
             u_max=u_max,
             bounds_state=tuple(cli.bounds_of(args, S).items()),
         )
-        if args.resume:
-            check_checkpoint(args.checkpoint, cfg)
     except TuneError as e:
         raise BadInput(str(e)) from None
+    return _Prepared(cfg, out, plot, fallback)
+
+
+def run(args: argparse.Namespace, S) -> int:
+    """Execute ``bsmc tune`` for system class ``S``."""
+    argv = list(sys.argv)
+    cfg, out, plot, fallback = check(args, S)
+    if args.resume:
+        from .tuner import TuneError, check_checkpoint
+
+        try:
+            check_checkpoint(args.checkpoint, cfg)
+        except TuneError as e:
+            raise BadInput(str(e)) from None
 
     # Everything the user gave is valid: from here on only the tuning itself can fail.
     import jax
@@ -610,8 +629,9 @@ def run(args: argparse.Namespace, S) -> int:
     import optax
 
     import bsmc_jax
-    from bsmc_jax import save_gains_file
+    from bsmc_jax import GainsFile, save_gains_file
 
+    from .defaults import CLI_METHOD
     from .tuner import Tuner, from_gains, tune
     from .tuner import controller as make_controller
 
@@ -822,4 +842,4 @@ def run(args: argparse.Namespace, S) -> int:
 
 
 #: The plug-in object that ``bsmc`` loads (entry point ``tune``).
-COMMAND = SimpleNamespace(name="tune", add_parser=add_parser, run=run)
+COMMAND = SimpleNamespace(name="tune", add_parser=add_parser, check=check, run=run)

@@ -15,9 +15,8 @@ ones the batch metrics use, read out soft here and hard there.
 
 from __future__ import annotations
 
-import dataclasses
 import math
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -36,85 +35,8 @@ from bsmc_jax import (
     settling_update,
 )
 
-AGGREGATES = ("mean", "cvar")
-
-
-@dataclasses.dataclass(frozen=True)
-class Objective:
-    """Weights, bands, temperatures and aggregation of the tuning cost.
-
-    Output weights and bands follow the system's outputs, in its order (for the
-    cart-pendulum: the rod angle θ, then the cart position p).
-
-    Attributes:
-        w_outputs: weight of each output's settling-time surrogate [1/s].
-        w_energy: weight of ``Σ u² dt`` [1/(input unit²·s)].
-        w_tv: weight of the input's total variation (chattering) [1/input unit].
-        w_overshoot: weight of the outputs' overshoot [1/output unit] (the largest
-            excursion of sign opposite to the initial error).
-        w_div: cost of one diverged scenario (times the diverged fraction).
-        bands: absolute settling band of each output, in its unit (``b_abs``).
-        tau_t: time temperature of the soft last exit [s].
-        tau_e: band temperature (of ``log(|e|/b)``, dimensionless).
-        aggregate: ``"mean"`` or ``"cvar"``.
-        alpha: CVaR level (the worst ``1 − α`` fraction is averaged).
-    """
-
-    w_outputs: tuple[float, ...] = (1.0, 1.0)
-    w_energy: float = 0.01
-    w_tv: float = 0.0
-    w_overshoot: float = 0.0
-    w_div: float = 20.0
-    bands: tuple[float, ...] = (0.01, 0.01)
-    tau_t: float = 0.5
-    tau_e: float = 0.05
-    aggregate: str = "mean"
-    alpha: float = 0.9
-
-    def __post_init__(self) -> None:
-        for f in dataclasses.fields(self):
-            if f.name == "aggregate":
-                continue
-            vs = getattr(self, f.name)
-            for v in vs if isinstance(vs, tuple) else (vs,):
-                if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
-                    raise ValueError(f"objective {f.name} must be finite numbers, got {vs!r}")
-                if f.name.startswith("w_") and v < 0:
-                    raise ValueError(f"objective weight {f.name} must be >= 0, got {v}")
-                if f.name in ("bands", "tau_t", "tau_e") and v <= 0:
-                    raise ValueError(f"objective {f.name} must be > 0, got {vs}")
-        if len(self.w_outputs) != len(self.bands):
-            raise ValueError("objective: one weight and one band per output")
-        if self.aggregate not in AGGREGATES:
-            raise ValueError(
-                f"unknown aggregate {self.aggregate!r}; expected 'mean' or 'cvar:ALPHA'"
-            )
-        if not 0 <= self.alpha < 1:
-            raise ValueError(f"CVaR alpha must be in [0, 1), got {self.alpha}")
-
-    @classmethod
-    def for_system(cls, system: Any, **kwargs) -> Objective:
-        """Defaults for ``system``: weight 1 and the output's own band for every output."""
-        n = len(system.outputs)
-        kwargs.setdefault("w_outputs", (1.0,) * n)
-        kwargs.setdefault("bands", tuple(float(o.band) for o in system.outputs))
-        return cls(**kwargs)
-
-    def to_json(self, system: Any) -> dict:
-        """Named by the outputs' states: ``w_theta``, ``band_theta``, ... for the cart-pendulum."""
-        d = {}
-        names = [system.state_names[o.state] for o in system.outputs]
-        for n, w in zip(names, self.w_outputs, strict=True):
-            d[f"w_{n}"] = w
-        d |= {k: getattr(self, k) for k in ("w_energy", "w_tv", "w_overshoot", "w_div")}
-        for n, b in zip(names, self.bands, strict=True):
-            d[f"band_{n}"] = b
-        d |= {k: getattr(self, k) for k in ("tau_t", "tau_e", "aggregate", "alpha")}
-        return d
-
-    @property
-    def aggregate_label(self) -> str:
-        return "mean" if self.aggregate == "mean" else f"cvar:{self.alpha:g}"
+from .config import AGGREGATES as AGGREGATES
+from .config import Objective as Objective
 
 
 class ScenarioCost(NamedTuple):

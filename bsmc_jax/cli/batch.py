@@ -289,16 +289,24 @@ def _scenario_brief(sc: dict, system: Any) -> str:
     return ", ".join(parts) + f", A {sc['amplitude']:.3g} {u}, ω {sc['omega']:.3g} rad/s"
 
 
-def run(args: argparse.Namespace, system_cls: Any) -> int:
+def check(args: argparse.Namespace, system_cls: Any) -> tuple:
+    """Every check of the options and input files, without JAX (``system_cls`` may be the
+    system's metadata class): the outputs, the checked gains file, the ranges and the
+    process settings."""
     S = system_cls
     common.check_limits_args(args, S)
     out = common.check_output(args.out, "--out", (".csv",))
     summary_path = common.check_output(args.summary, "--summary", (".json",))
     plot = common.check_output(args.plot, "--plot", common.PLOT_FORMATS)
-    spec = common.load_spec(args, S)
-
+    checked = common.check_gains(args, S)
     ranges = common.load_ranges(args, S)
-    procs = _processes(args)
+    return out, summary_path, plot, checked, ranges, _processes(args)
+
+
+def run(args: argparse.Namespace, system_cls: Any) -> int:
+    S = system_cls
+    out, summary_path, plot, checked, ranges, procs = check(args, S)
+    spec = common.spec_of(checked, S)
     if procs is not None:
         join_processes(args, procs)
     ctrl, plant, dtype, label = common.setup(args, spec)

@@ -355,7 +355,7 @@ def symbol(label: str) -> str:
 
 def check_limits_args(args: argparse.Namespace, system_cls: Any) -> None:
     """``--T``/``--dt``, the bounds, ``--epsilon`` and ``--u-max`` (before anything runs)."""
-    from ..sim.loop import Limits, check_limits, num_steps
+    from ..sim.limits import Limits, check_limits, num_steps
 
     try:
         num_steps(args.T, args.dt)
@@ -373,20 +373,37 @@ def _as_option(message: str) -> str:
     return re.sub(r"\b([a-z_]+)_max\b", lambda m: state_option(m.group(1)) + "-max", message)
 
 
+def check_gains(args: argparse.Namespace, system_cls: Any, option: str = "--gains") -> Any:
+    """The gains file of ``option`` checked without JAX (``None`` when none is given); a bad
+    file, or one for another system, is bad input."""
+    from ..io.gains_doc import GainsFileError, read_gains_document
+
+    path = getattr(args, option.lstrip("-").replace("-", "_"))
+    if not path:
+        return None
+    try:
+        checked = read_gains_document(path)
+    except GainsFileError as e:
+        raise BadInput(str(e) if option == "--gains" else f"{option}: {e}") from None
+    if checked.system != system_cls.name:
+        where = "" if option == "--gains" else f"{option}: "
+        raise BadInput(
+            f"{where}gains file {path} is for the {checked.system} system, not "
+            f"{system_cls.name} (add --system {checked.system})"
+        )
+    return checked
+
+
+def spec_of(checked: Any, system_cls: Any) -> Any:
+    """The :class:`~bsmc_jax.GainsFile` of a checked gains file, or the system's defaults."""
+    from ..io.gains_file import GainsFile, gains_file_of
+
+    return GainsFile.for_system(system_cls()) if checked is None else gains_file_of(checked)
+
+
 def load_spec(args: argparse.Namespace, system_cls: Any) -> Any:
     """The gains file (or the system's defaults); a file for another system is bad input."""
-    from ..io.gains_file import GainsFile, GainsFileError, load_gains_file
-
-    try:
-        spec = load_gains_file(args.gains) if args.gains else GainsFile.for_system(system_cls())
-    except GainsFileError as e:
-        raise BadInput(str(e)) from None
-    if spec.system != system_cls.name:
-        raise BadInput(
-            f"gains file {args.gains} is for the {spec.system} system, not {system_cls.name} "
-            f"(add --system {spec.system})"
-        )
-    return spec
+    return spec_of(check_gains(args, system_cls), system_cls)
 
 
 def warn_disturbance(t_on: float, t_off: float, T: float, what: str = "the disturbance") -> None:
@@ -429,7 +446,7 @@ def given(args: argparse.Namespace, option: str) -> bool:
 
 def load_ranges(args: argparse.Namespace, system_cls: Any) -> Any:
     """``--ranges`` (or the system's defaults), validated, inside the divergence bounds."""
-    from ..sim.sampler import ScenarioRanges, load_ranges
+    from ..sim.ranges import ScenarioRanges, load_ranges
 
     try:
         ranges = load_ranges(args.ranges, system_cls) if args.ranges else ScenarioRanges(system_cls)
@@ -447,7 +464,7 @@ def load_ranges(args: argparse.Namespace, system_cls: Any) -> Any:
 
 def limits_of(args: argparse.Namespace, spec: Any, system_cls: Any) -> Any:
     """``--u-max`` over the gains file's ``controller.u_max``; the bounds from the options."""
-    from ..sim.loop import Limits
+    from ..sim.limits import Limits
 
     return Limits(
         u_max=spec.u_max if args.u_max is None else args.u_max,

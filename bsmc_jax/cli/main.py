@@ -25,7 +25,9 @@ from .common import (
 )
 
 #: Entry-point group of command plug-ins: objects with ``name``, ``add_parser(sub,
-#: system_cls)`` and ``run(args, system_cls)``.
+#: system_cls)``, ``run(args, system_cls)`` and optionally ``check(args, info_cls)``, which
+#: validates the options and input files without JAX (``info_cls``: the system's
+#: :mod:`~bsmc_jax.systems.catalog` class) before ``run`` gets the model's class.
 PLUGIN_GROUP = "bsmc.commands"
 
 
@@ -104,15 +106,17 @@ def main(argv: list[str] | None = None) -> int:
         if args.command is None:
             parser.print_help()
             return EXIT_BAD_INPUT
-        commands = {
-            "simulate": simulate.run,
-            "batch": batch.run,
-            "reproduce": reproduce.run,
-        } | {p.name: p.run for p in plugins}
+        command = {"simulate": simulate, "batch": batch, "reproduce": reproduce} | {
+            p.name: p for p in plugins
+        }
+        command = command[args.command]
+        args._argv = argv  # which options were given (a replay refuses contradicting ones)
+        if hasattr(command, "check"):
+            # Every error in the options and input files, answered before JAX is imported.
+            command.check(args, system_cls)
         from ..systems import system_class  # the model, and JAX, only now
 
-        args._argv = argv  # which options were given (a replay refuses contradicting ones)
-        rc = commands[args.command](args, system_class(system_cls.name))
+        rc = command.run(args, system_class(system_cls.name))
         if interrupted() and rc != 130:  # a Ctrl-C swallowed on the way; the work finished
             print("bsmc: interrupted, after the run had finished and written its outputs",
                   file=sys.stderr)  # fmt: skip

@@ -336,7 +336,9 @@ def add_parser(sub: Any, system_cls: Any) -> None:
     rep.add_argument("--dt", type=common.finite("--dt"), default=1e-3, help="RK4 step [s] (0.001)")
 
 
-def run(args: Any, system_cls: Any) -> int:
+def check(args: Any, system_cls: Any) -> tuple:
+    """Every check of the options and the gains file, without JAX: the controllers, the
+    output folder and the checked gains file (``None`` unless ``bsmc_tuned`` is drawn)."""
     names = [c.strip() for c in args.controllers.split(",") if c.strip()]
     for c in names:
         if c not in CONTROLLER_NAMES:
@@ -353,7 +355,7 @@ def run(args: Any, system_cls: Any) -> int:
         raise BadInput(f"--outdir {outdir}: folder {parent} does not exist")
     if not os.access(parent, os.W_OK):
         raise BadInput(f"--outdir {outdir}: folder {parent} is not writable")
-    from ..sim.loop import num_steps
+    from ..sim.limits import num_steps
 
     try:
         num_steps(args.T, args.dt)
@@ -361,16 +363,24 @@ def run(args: Any, system_cls: Any) -> int:
         raise BadInput(str(e)) from None
     if not abs(args.theta0) < 1.4:
         raise BadInput(f"--theta0 {args.theta0}: must satisfy |theta0| < 1.4 rad")
-    spec = None
-    from ..io.gains_file import GainsFileError, load_gains_file
-
+    checked = None
     if "bsmc_tuned" in names and args.gains:
+        from ..io.gains_doc import GainsFileError, read_gains_document
+
         try:
-            spec = load_gains_file(args.gains)
+            checked = read_gains_document(args.gains)
         except GainsFileError as e:
             raise BadInput(str(e)) from None
-        if spec.system != "cart-pole":
-            raise BadInput(f"gains file {args.gains} is for {spec.system}, not the cart-pole")
+        if checked.system != "cart-pole":
+            raise BadInput(f"gains file {args.gains} is for {checked.system}, not the cart-pole")
+    return names, outdir, checked
+
+
+def run(args: Any, system_cls: Any) -> int:
+    names, outdir, checked = check(args, system_cls)
+    from ..io.gains_file import gains_file_of, load_gains_file
+
+    spec = None if checked is None else gains_file_of(checked)
     common.warn_disturbance(20.0, 30.0, args.T, "the paper's 0.3 cos t N")  # input is valid
     outdir.mkdir(exist_ok=True)
     if "bsmc_tuned" in names and spec is None:

@@ -3,11 +3,10 @@
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import io
 import math
 import time
-from typing import Any
+from typing import Any, NamedTuple
 
 from . import common
 from .common import BadInput, finite, state_option
@@ -208,10 +207,11 @@ def _replay_row(path: str, scenario_id: int) -> dict[str, float]:
 
 def _replay_settings(args: argparse.Namespace, S: Any) -> Any:
     """Read the batch's settings beside ``--replay`` and put them into ``args``; an option
-    given on the command line that contradicts them is bad input. Returns the gains file."""
+    given on the command line that contradicts them is bad input. Returns the checked gains
+    file."""
     import json
 
-    from ..io.gains_file import GainsFileError, parse_gains_json
+    from ..io.gains_doc import GainsFileError, check_gains_json
 
     path = common.settings_path(args.replay)
     try:
@@ -231,7 +231,7 @@ def _replay_settings(args: argparse.Namespace, S: Any) -> Any:
             f"(add --system {settings.get('system')})"
         )
     try:
-        spec = parse_gains_json(settings["gains_file"], f"{path} gains")
+        checked = check_gains_json(settings["gains_file"], f"{path} gains")
         wanted = {
             "--T": ("T", float(settings["T"])),
             "--dt": ("dt", float(settings["dt"])),
@@ -258,17 +258,29 @@ def _replay_settings(args: argparse.Namespace, S: Any) -> Any:
             )
         setattr(args, dest, value)
     if args.u_max is None:
-        spec = dataclasses.replace(spec, u_max=math.inf)  # the batch ran without a limit
+        checked = checked._replace(u_max=math.inf)  # the batch ran without a limit
     args.gains_source = f"{settings['gains_source']} (as the batch {args.replay} ran)"
-    return spec
+    return checked
 
 
-def run(args: argparse.Namespace, system_cls: Any) -> int:
+class _Prepared(NamedTuple):
+    replay: dict[str, float] | None  # the replayed CSV row
+    gains: Any  # the checked gains file (io.gains_doc.CheckedGainsFile) or None: defaults
+    x0: list[float]
+    disturbance: str
+    out: Any
+    plot: Any
+    summary: Any
+
+
+def check(args: argparse.Namespace, system_cls: Any) -> _Prepared:
+    """Every check of the options and input files, without JAX (``system_cls`` may be the
+    system's metadata class); a replay's settings go into ``args``."""
     S = system_cls
-    replay_spec = replay = None
+    replay = checked = None
     if args.replay is not None and args.id is not None:
         replay = _replay_row(args.replay, args.id)  # the CSV's errors before the settings'
-        replay_spec = _replay_settings(args, S)
+        checked = _replay_settings(args, S)
     common.check_limits_args(args, S)
     x0_keys = [f"x0_{s}" for s in S.state_names]
     if args.replay is not None or args.id is not None:
@@ -303,7 +315,15 @@ def run(args: argparse.Namespace, system_cls: Any) -> int:
     out = common.check_output(args.out, "--out", (".csv",))
     plot = common.check_output(args.plot, "--plot", common.PLOT_FORMATS)
     summary_path = common.check_output(args.summary, "--summary", (".json",))
-    spec = replay_spec if replay_spec is not None else common.load_spec(args, S)
+    if replay is None:
+        checked = common.check_gains(args, S)
+    return _Prepared(replay, checked, x0, disturbance, out, plot, summary_path)
+
+
+def run(args: argparse.Namespace, system_cls: Any) -> int:
+    S = system_cls
+    replay, checked, x0, disturbance, out, plot, summary_path = check(args, S)
+    spec = common.spec_of(checked, S)
     ctrl, plant, dtype, label = common.setup(args, spec)
 
     import jax
@@ -363,7 +383,7 @@ def run(args: argparse.Namespace, system_cls: Any) -> int:
     if math.isfinite(limits.u_max):
         whence = (
             "the replayed batch"
-            if replay_spec is not None
+            if replay is not None
             else "--u-max"
             if args.u_max is not None
             else "the gains file's controller.u_max"

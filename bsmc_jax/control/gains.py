@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import math
 from typing import NamedTuple
 
 import jax
@@ -11,6 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
+from ..io.gains_doc import check_gain_values, check_schedule_values
 from ..systems.cart_pole import TABLE1_ETA as _TABLE1_ETA
 from ..systems.cart_pole import TABLE1_GAMMA as _TABLE1_GAMMA
 
@@ -54,25 +54,8 @@ def validate_gains(eta: object, gamma: object, where: str = "gains") -> Gains:
         ValueError: naming the offending field, for wrong lengths, non-finite values,
             ``η ≤ 0`` or ``γ < 0``.
     """
-    out = []
-    for name, values, positive in (("eta", eta, True), ("gamma", gamma, False)):
-        field = f"{where}.{name}"
-        try:
-            a = np.asarray(values, dtype=np.float64)
-        except (TypeError, ValueError):
-            raise ValueError(f"{field} must be a list of 4 numbers") from None
-        if a.shape != (4,):
-            raise ValueError(f"{field} must have 4 entries, got shape {a.shape}")
-        for i, v in enumerate(a):
-            label = f"{field}[{i}] ({name}{i + 1})"
-            if not math.isfinite(v):
-                raise ValueError(f"{label} is not finite: {v}")
-            if positive and v <= 0:
-                raise ValueError(f"{label} must be > 0, got {v}")
-            if not positive and v < 0:
-                raise ValueError(f"{label} must be >= 0, got {v}")
-        out.append(a)
-    return Gains(eta=out[0], gamma=out[1])
+    g = check_gain_values(eta, gamma, where)
+    return Gains(eta=g.eta, gamma=g.gamma)
 
 
 @jax.tree_util.register_dataclass
@@ -144,35 +127,5 @@ def validate_schedule(
 ) -> ScheduledGains:
     """Check a concrete schedule; ``ValueError`` naming the field (knots not increasing or
     negative, values not finite, ``η ≤ 0``, ``γ < 0``, wrong shapes, unknown variable)."""
-    if variable not in states:
-        raise ValueError(f"{where}.variable must be one of {', '.join(states)}, got {variable!r}")
-    try:
-        k = np.asarray(knots, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise ValueError(f"{where}.knots must be a list of numbers") from None
-    if k.ndim != 1 or k.shape[0] < 1:
-        raise ValueError(f"{where}.knots must be a non-empty list of numbers")
-    if not np.all(np.isfinite(k)):
-        raise ValueError(f"{where}.knots are not all finite")
-    if np.any(k < 0):
-        raise ValueError(f"{where}.knots must be >= 0 (they are values of |{variable}|)")
-    if np.any(np.diff(k) <= 0):
-        j = int(np.argmax(np.diff(k) <= 0))
-        raise ValueError(
-            f"{where}.knots must be increasing: knot {j + 1} = {k[j + 1]:g} after {k[j]:g}"
-        )
-    rows = []
-    for name, values in (("eta", eta), ("gamma", gamma)):
-        try:
-            a = np.asarray(values, dtype=np.float64)
-        except (TypeError, ValueError):
-            raise ValueError(f"{where}.{name} must be one list of 4 numbers per knot") from None
-        if a.shape != (k.shape[0], 4):
-            raise ValueError(
-                f"{where}.{name} must have one list of 4 numbers per knot "
-                f"({k.shape[0]} × 4), got shape {a.shape}"
-            )
-        rows.append(a)
-    for j in range(k.shape[0]):
-        validate_gains(rows[0][j], rows[1][j], where=f"{where}[knot {j}]")
-    return ScheduledGains(variable=variable, knots=k, eta=rows[0], gamma=rows[1])
+    g = check_schedule_values(variable, knots, eta, gamma, states, where)
+    return ScheduledGains(variable=variable, knots=g.knots, eta=g.eta, gamma=g.gamma)

@@ -16,21 +16,12 @@ from typing import Any
 
 import numpy as np
 
-from ..control.bsmc import SWITCHING_KINDS, VARIANTS
-from ..control.gains import Gains, ScheduledGains, validate_gains, validate_schedule
-from ..systems import SYSTEMS, CartPole, System, system_class
+from ..control.gains import Gains, ScheduledGains
+from ..systems import CartPole, System, system_class
 from .files import atomic_write_bytes, read_json
-
-SCHEMA = "bsmc-gains/2"
-SCHEMA_V1 = "bsmc-gains/1"
-_TOP_KEYS = {
-    "schema", "system", "gains", "controller", "plant", "objective", "metrics", "provenance",
-}  # fmt: skip
-
-
-class GainsFileError(ValueError):
-    """A gains file that cannot be read or does not follow the schema; the message names the
-    file and the field."""
+from .gains_doc import SCHEMA as SCHEMA
+from .gains_doc import SCHEMA_V1 as SCHEMA_V1
+from .gains_doc import CheckedGainsFile, GainsFileError, check_gains_json, gains_source
 
 
 @dataclasses.dataclass(frozen=True)
@@ -118,129 +109,32 @@ def _json_safe(value: Any) -> Any:
     return value
 
 
-def _section(
-    doc: dict, key: str, keys: tuple[str, ...] | set[str], err, optional: tuple[str, ...] = ()
-) -> dict:
-    if key not in doc:
-        raise err(f"missing field '{key}'")
-    sec = doc[key]
-    if not isinstance(sec, dict):
-        raise err(f"field '{key}' must be an object")
-    unknown = sorted(set(sec) - set(keys) - set(optional))
-    if unknown:
-        raise err(f"unknown field '{key}.{unknown[0]}'")
-    for k in keys:
-        if k not in sec:
-            raise err(f"missing field '{key}.{k}'")
-    return sec
-
-
-def _number(value: Any, field: str, err, positive: bool = True) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise err(f"field '{field}' must be a number, got {value!r}")
-    v = float(value)
-    if not math.isfinite(v):
-        raise err(f"field '{field}' is not finite: {value!r}")
-    if positive and v <= 0:
-        raise err(f"field '{field}' must be > 0, got {v}")
-    return v
-
-
-def _numbers(value: Any, depth: int) -> bool:
-    """``value`` is a list of numbers (``depth`` 1) or a list of such lists (2)."""
-    if not isinstance(value, list):
-        return False
-    if depth == 1:
-        return all(not isinstance(v, bool) and isinstance(v, int | float) for v in value)
-    return all(_numbers(v, 1) for v in value)
-
-
 def parse_gains_json(doc: Any, source: str = "gains file") -> GainsFile:
     """Validate a decoded gains document and return its contents.
 
     Raises:
         GainsFileError: with a one-line message naming ``source`` and the field.
     """
+    return gains_file_of(check_gains_json(doc, source))
 
-    def err(msg: str) -> GainsFileError:
-        return GainsFileError(f"{source}: {msg}")
 
-    if not isinstance(doc, dict):
-        raise err("top level must be a JSON object")
-    unknown = sorted(set(doc) - _TOP_KEYS)
-    if unknown:
-        raise err(f"unknown field '{unknown[0]}'")
-    if "schema" not in doc:
-        raise err("missing field 'schema'")
-    if doc["schema"] not in (SCHEMA, SCHEMA_V1):
-        raise err(f"unknown schema {doc['schema']!r}; expected {SCHEMA!r} (or {SCHEMA_V1!r})")
-    if doc["schema"] == SCHEMA_V1:
-        if "system" in doc:
-            raise err(f"unknown field 'system' (schema {SCHEMA_V1!r} is the cart-pendulum's)")
-        cls = CartPole
+def gains_file_of(checked: CheckedGainsFile) -> GainsFile:
+    """The :class:`GainsFile` of a checked document (see :func:`check_gains_json`)."""
+    g = checked.gains
+    if g.knots is not None:
+        gains = ScheduledGains(variable=g.variable, knots=g.knots, eta=g.eta, gamma=g.gamma)
     else:
-        if "system" not in doc:
-            raise err("missing field 'system'")
-        if doc["system"] not in SYSTEMS:
-            raise err(f"field 'system' must be one of {', '.join(SYSTEMS)}, got {doc['system']!r}")
-        cls = system_class(doc["system"])
-
-    g = _section(doc, "gains", ("eta", "gamma"), err, ("variable", "knots"))
-    if "knots" in g or "variable" in g:
-        if doc["schema"] == SCHEMA_V1:
-            raise err(f"scheduled gains need schema {SCHEMA!r}")
-        for k in ("variable", "knots"):
-            if k not in g:
-                raise err(f"missing field 'gains.{k}' (scheduled gains need variable and knots)")
-        if not isinstance(g["variable"], str):
-            raise err(f"field 'gains.variable' must be a state name, got {g['variable']!r}")
-        for name in ("knots", "eta", "gamma"):
-            if not _numbers(g[name], depth=1 if name == "knots" else 2):
-                what = "a list of numbers" if name == "knots" else "one list of 4 numbers per knot"
-                raise err(f"field 'gains.{name}' must be {what}")
-        try:
-            gains = validate_schedule(
-                g["variable"], g["knots"], g["eta"], g["gamma"], cls.state_names, where="gains"
-            )
-        except ValueError as e:
-            raise err(f"field {e}") from None
-    else:
-        for name in ("eta", "gamma"):
-            if not _numbers(g[name], depth=1):
-                raise err(f"field 'gains.{name}' must be a list of 4 numbers")
-        try:
-            gains = validate_gains(g["eta"], g["gamma"], where="gains")
-        except ValueError as e:
-            raise err(f"field {e}") from None
-
-    c = _section(doc, "controller", ("variant", "switching", "epsilon"), err, ("u_max",))
-    if c["variant"] not in VARIANTS:
-        raise err(f"field 'controller.variant' must be one of {VARIANTS}, got {c['variant']!r}")
-    if c["switching"] not in SWITCHING_KINDS:
-        raise err(
-            f"field 'controller.switching' must be one of {SWITCHING_KINDS}, got {c['switching']!r}"
-        )
-    epsilon = _number(c["epsilon"], "controller.epsilon", err)
-    u_max = c.get("u_max")
-    u_max = math.inf if u_max is None else _number(u_max, "controller.u_max", err)
-
-    p = _section(doc, "plant", cls.param_names, err)
-    plant = cls.from_param_values({k: _number(p[k], f"plant.{k}", err) for k in cls.param_names})
-
-    extras = {}
-    for key in ("objective", "metrics", "provenance"):
-        v = doc.get(key, {})
-        if not isinstance(v, dict):
-            raise err(f"field '{key}' must be an object")
-        extras[key] = v
+        gains = Gains(eta=g.eta, gamma=g.gamma)
     return GainsFile(
         gains=gains,
-        variant=c["variant"],
-        switching=c["switching"],
-        epsilon=epsilon,
-        u_max=u_max,
-        plant=plant,
-        **extras,
+        variant=checked.variant,
+        switching=checked.switching,
+        epsilon=checked.epsilon,
+        u_max=checked.u_max,
+        plant=system_class(checked.system).from_param_values(checked.plant),
+        objective=checked.objective,
+        metrics=checked.metrics,
+        provenance=checked.provenance,
     )
 
 
@@ -251,7 +145,7 @@ def load_gains_file(path: str | os.PathLike) -> GainsFile:
         GainsFileError: unreadable file, invalid JSON, or a schema violation; the message is
             one line naming the file and the field.
     """
-    source = f"gains file {os.fspath(path)}"
+    source = gains_source(path)
     return parse_gains_json(read_json(path, source, GainsFileError), source)
 
 

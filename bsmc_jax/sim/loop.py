@@ -10,8 +10,7 @@ from __future__ import annotations
 
 import enum
 import functools
-import math
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 from typing import Any, NamedTuple
 
 import jax
@@ -22,6 +21,10 @@ from jax import Array
 from ..control.bsmc import ControlOutput
 from ..systems import CartPole, System
 from ..systems.catalog import MODES as MODES
+from .limits import Limits as Limits
+from .limits import _concrete_bounds
+from .limits import check_limits as check_limits
+from .limits import num_steps as num_steps
 from .scenario import Scenario
 
 Controller = Callable[[Array, Array], ControlOutput]
@@ -58,70 +61,6 @@ STATUS_HELP = {
     Status.OUT_OF_DOMAIN: "diverged: the state left the domain where the law is defined",
     Status.STATE_BOUND: "diverged: a state reached its divergence bound",
 }
-
-
-class Limits(NamedTuple):
-    """Actuator limit and divergence set of a run.
-
-    Attributes:
-        u_max: actuator limit (the law's demand is clipped to ``±u_max``) [input unit].
-        coeff_min: ``|coeff|`` below this flags a singular point of the law.
-        bounds: divergence bounds by state name (``|x_i| ≥ bound`` diverges), overriding the
-            system's defaults (e.g. ``{"theta": 1.4, "p": 50.0}`` for the cart-pendulum).
-    """
-
-    u_max: Any = math.inf
-    coeff_min: Any = 1e-3
-    bounds: Mapping[str, Any] | None = None
-
-    def resolve(self, system: System) -> tuple[tuple[int, ...], tuple[Any, ...]]:
-        """``(state indices, bound values)`` of every bounded state, in state order."""
-        given = dict(self.bounds or {})
-        unknown = sorted(set(given) - set(system.state_names))
-        if unknown:
-            raise ValueError(
-                f"bound on {unknown[0]!r}: not a state of {system.name} "
-                f"(states: {', '.join(system.state_names)})"
-            )
-        idx, vals = [], []
-        for i, name in enumerate(system.state_names):
-            b = given.get(name, system.bounds[i])
-            if name in given or math.isfinite(system.bounds[i]):
-                idx.append(i)
-                vals.append(b)
-        return tuple(idx), tuple(vals)
-
-
-def _concrete_bounds(system: System, limits: Limits):
-    """``(state index, bound)`` of every bounded state whose bound is a concrete number."""
-    idx, vals = limits.resolve(system)
-    for i, b in zip(idx, vals, strict=True):
-        try:
-            yield i, float(b)
-        except (TypeError, jax.errors.ConcretizationTypeError):
-            continue
-
-
-def check_limits(system: System, limits: Limits) -> None:
-    """Validate concrete limits against ``system`` (``ValueError`` naming the bound)."""
-    for i, b in _concrete_bounds(system, limits):
-        name = system.state_names[i]
-        lo, hi = system.domain[i]
-        edge = min(-lo, hi)
-        if not b > 0 or math.isnan(b):
-            raise ValueError(f"the divergence bound {name}_max must be > 0, got {b}")
-        if b >= edge:
-            raise ValueError(
-                f"the divergence bound {name}_max must be inside the law's domain "
-                f"|{name}| < {edge:.4g}, got {b}"
-            )
-    for label, v in (("u_max", limits.u_max), ("coeff_min", limits.coeff_min)):
-        try:
-            v = float(v)
-        except (TypeError, jax.errors.ConcretizationTypeError):
-            continue
-        if not v > 0 and not (label == "coeff_min" and v == 0):
-            raise ValueError(f"{label} must be > 0, got {v}")
 
 
 class Trajectory(NamedTuple):
@@ -201,21 +140,6 @@ class Carry(NamedTuple):
     t_diverged: Array
     min_abs_coeff: Array
     max_abs_u_demand: Array
-
-
-def num_steps(T: float, dt: float) -> int:
-    """Number of steps of length ``dt`` in the horizon ``T``; raises unless ``T/dt`` is whole."""
-    for name, v in (("T", T), ("dt", dt)):
-        if not (isinstance(v, int | float | np.floating) and math.isfinite(v)):
-            raise ValueError(f"{name} must be a finite number, got {v!r}")
-        if v <= 0:
-            raise ValueError(f"{name} must be > 0, got {v}")
-    if dt > T:
-        raise ValueError(f"dt = {dt} s is larger than the horizon T = {T} s")
-    n = round(T / dt)
-    if abs(n * dt - T) > 1e-9 * max(T, 1.0):
-        raise ValueError(f"T = {T} s is not a whole number of steps dt = {dt} s ({T / dt:.4g})")
-    return n
 
 
 class Sample(NamedTuple):
