@@ -11,7 +11,9 @@ as (a) a Python loop over scenarios calling the jitted single-scenario simulator
 ``solve_ivp`` per scenario (RK45 and LSODA, rtol = 1e-6) with the law as a jitted
 single-state function, on a subset and scaled, and (c) diffrax ``diffeqsolve`` with a
 hand-written classical RK4 tableau at the same fixed step, vmapped (continuous mode, as
-diffrax evaluates the vector field at every stage), and prints each ratio.
+diffrax evaluates the vector field at every stage) against our closed loop's scan alone with
+the final state as its only output, the two taking turns three times (medians), and prints
+each ratio.
 
 Usage:
     python experiments/bench_batch.py                      # B ∈ {1000, 10000}, T = 40 s
@@ -58,7 +60,7 @@ def run_config(B: int, T: float, dt: float, mode: str, dtype: str, repeats: int)
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
     from bsmc_jax import BSMC, CartPole, Limits, num_steps, sample_scenarios, scenario_features
-    from bsmc_jax.sim.batch import CHUNK_PER_DEVICE, _put, _run_chunk, _take, _to_host
+    from bsmc_jax.sim.batch import _put, _run_chunk, _take, _to_host, chunk_size
 
     n = num_steps(T, dt)
     scen = jax.tree.map(np.asarray, sample_scenarios(jax.random.key(0), B, dtype=dtype))
@@ -67,12 +69,12 @@ def run_config(B: int, T: float, dt: float, mode: str, dtype: str, repeats: int)
     limits = Limits()
     bands = None
     kw = dict(n=n, dt=dt, mode=mode, features=scenario_features(scen))
-    # What simulate_batch does: chunks of CHUNK_PER_DEVICE scenarios per device, each sharded
-    # over every host device (one per core), the last one padded; results fetched per chunk.
+    # What simulate_batch does: balanced chunks of at most CHUNK_PER_DEVICE scenarios per
+    # device, each sharded over every host device (one per core), the last one padded;
+    # results fetched per chunk.
     devices = jax.devices()
     sharding = NamedSharding(Mesh(np.array(devices), ("batch",)), PartitionSpec("batch"))
-    chunk = min(CHUNK_PER_DEVICE * len(devices), B)
-    chunk = len(devices) * -(-chunk // len(devices))
+    chunk = chunk_size(B, len(devices))
     chunks = [np.minimum(np.arange(s, s + chunk), B - 1) for s in range(0, B, chunk)]
     t0 = time.perf_counter()
     first = _put(_take(scen, chunks[0]), sharding)
@@ -111,7 +113,7 @@ def run_baselines(B: int, T: float, dt: float, subset: int, ivp_subset: int) -> 
 
     from bsmc_jax import BSMC, CartPole, Features, Limits, num_steps, sample_scenarios
     from bsmc_jax.sim.batch import _run_chunk
-    from bsmc_jax.sim.loop import _simulate
+    from bsmc_jax.sim.loop import _simulate, closed_loop
 
     n = num_steps(T, dt)
     scen = sample_scenarios(jax.random.key(0), B)
@@ -184,15 +186,28 @@ def run_baselines(B: int, T: float, dt: float, subset: int, ivp_subset: int) -> 
         return sol.ys[-1]
 
     dfx = jax.jit(jax.vmap(dfx_one)).lower(no_delta).compile()
-    t_dfx = _timed(lambda: jax.block_until_ready(dfx(no_delta)), 1)
 
     def ours_final_one(s):
-        tr = _simulate(ctrl, s, plant, limits, n=n, dt=dt, mode="continuous", k=n, features=feats)
-        return tr.x[-1], tr.diverged
+        # The closed loop's scan and nothing else (no recorder, no metrics): what diffrax
+        # computes, plus our divergence checks.
+        init, step, _ = closed_loop(
+            ctrl, s, plant, limits, dt=dt, mode="continuous", features=feats
+        )
+        carry, _ = jax.lax.scan(lambda c, i: (step(c, i)[0], None), init, jnp.arange(n))
+        return jnp.stack(carry.x), carry.diverged
 
     ours_final = jax.jit(jax.vmap(ours_final_one))
     ours_final = ours_final.lower(no_delta).compile()
-    t_final = _timed(lambda: jax.block_until_ready(ours_final(no_delta)), 1)
+    # diffrax and ours take turns (three runs each, medians), so load on the machine slows
+    # both alike.
+    runs = {"diffrax": [], "ours": []}
+    for _ in range(3):
+        for name, prog in (("diffrax", dfx), ("ours", ours_final)):
+            t0 = time.perf_counter()
+            jax.block_until_ready(prog(no_delta))
+            runs[name].append(time.perf_counter() - t0)
+    t_dfx, t_final = (statistics.median(runs[k]) for k in ("diffrax", "ours"))
+    out["diffrax_vs_ours_runs_s"] = runs
     out["diffrax_continuous_s"] = t_dfx
     out["ours_continuous_final_state_s"] = t_final
     out["ratio_diffrax_vs_ours_final_state"] = t_dfx / t_final

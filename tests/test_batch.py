@@ -186,3 +186,20 @@ def test_bad_batch_settings():
     with pytest.raises(ValueError, match="record"):
         simulate_batch(BSMC(), sc, T=1.0, dt=0.1, record=[5])
     assert jnp.asarray(sc.x0).shape == (3, 4)
+
+
+def test_default_chunks_are_balanced_and_waste_little_padding():
+    from bsmc_jax.sim.batch import CHUNK_PER_DEVICE, chunk_size
+
+    assert chunk_size(10_000, 2) == 2_000  # 5 chunks of 2 000, not 5 of 2 048
+    for B in (1, 7, 999, 1_000, 2_048, 2_049, 4_097, 10_000, 123_457):
+        for n_dev in (1, 2, 3, 8):
+            c = chunk_size(B, n_dev)
+            cap = CHUNK_PER_DEVICE * n_dev
+            fewest = -(-B // cap)  # the fewest chunks of at most `cap` scenarios
+            n_chunks = -(-B // c)
+            assert c % n_dev == 0 and c <= max(cap, n_dev), (B, n_dev, c)
+            assert n_chunks == fewest, (B, n_dev, c)
+            assert n_chunks * c - B < n_dev * n_chunks, (B, n_dev, c)  # padding per chunk < n_dev
+    # An explicit chunk is kept (rounded up to a multiple of the devices).
+    assert chunk_size(10_000, 2, 1_001) == 1_002 and chunk_size(500, 2, 1_000) == 500

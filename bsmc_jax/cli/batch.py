@@ -318,7 +318,7 @@ def run(args: argparse.Namespace, system_cls: Any) -> int:
     from ..io.files import atomic_write_bytes
 
     lead = jax.process_index() == 0  # only process 0 writes and reports
-    from ..sim.batch import CHUNK_PER_DEVICE, batch_result_from_chunks, simulate_batch, summarize
+    from ..sim.batch import batch_result_from_chunks, chunk_size, simulate_batch, summarize
     from ..sim.loop import num_steps
     from ..sim.sampler import sample_scenarios
 
@@ -386,7 +386,7 @@ def run(args: argparse.Namespace, system_cls: Any) -> int:
         "dt": args.dt,
         "mode": args.mode,
         "dtype": args.dtype,
-        "chunk": args.chunk or CHUNK_PER_DEVICE * jax.device_count(),
+        "chunk": chunk_size(args.n, jax.device_count(), args.chunk),
         "gains": args.gains,
         "gains_source": common.gains_source(args, spec),
         "gains_file": spec.to_json(),

@@ -83,6 +83,19 @@ def _run_chunk(controller, scenarios, plant, limits, bands, *, n, dt, mode, feat
     return jax.vmap(one)(scenarios)
 
 
+def chunk_size(B: int, n_devices: int, chunk: int | None = None) -> int:
+    """Scenarios per compiled call for a batch of ``B`` over ``n_devices``: a multiple of
+    ``n_devices``. Given ``chunk``, that many (rounded up to the multiple). By default at most
+    ``CHUNK_PER_DEVICE`` per device, in as few chunks as that allows, made as equal as possible:
+    the padded last chunk then wastes less than ``n_devices`` scenarios per chunk (B = 10 000 on
+    two devices: 5 chunks of 2 000, not 5 of 2 048 with 240 padding scenarios simulated for
+    nothing)."""
+    if chunk is not None:
+        return n_devices * math.ceil(min(chunk, B) / n_devices)
+    n_chunks = math.ceil(B / (CHUNK_PER_DEVICE * n_devices))
+    return n_devices * math.ceil(math.ceil(B / n_chunks) / n_devices)
+
+
 def batch_size(scenarios: Scenario) -> int:
     shape = np.shape(scenarios.x0)
     if len(shape) != 2 or shape[1] != 4:
@@ -151,9 +164,10 @@ def simulate_batch(
         T, dt, mode, plant, limits, u_max, coeff_min: as in :func:`simulate`.
         bands: absolute settling band per output of the system (default: the outputs').
         chunk: scenarios per compiled call; the last chunk is padded, so every chunk has the
-            same shape and compiles once. Default: ``CHUNK_PER_DEVICE`` (1024) per device —
-            a step's working set then stays in the core's cache (measured: larger chunks run
-            up to 1.25× slower per scenario-step on the CPU).
+            same shape and compiles once. Default: at most ``CHUNK_PER_DEVICE`` (1024) per
+            device, the chunks balanced (:func:`chunk_size`) — a step's working set then stays
+            in the core's cache (measured: larger chunks run up to 1.25× slower per
+            scenario-step on the CPU).
         devices: devices to shard each chunk over.
         record: indices of scenarios whose (decimated) trajectories are also returned.
         decimate: keep every ``decimate``-th sample of recorded trajectories.
@@ -188,8 +202,7 @@ def simulate_batch(
     bands = None if bands is None else tuple(float(b) for b in bands)
     devices = list(jax.local_devices() if devices is None else devices)
     n_dev = len(devices)
-    chunk = min(CHUNK_PER_DEVICE * n_dev if chunk is None else chunk, B)
-    chunk = n_dev * math.ceil(chunk / n_dev)
+    chunk = chunk_size(B, n_dev, chunk)
     sharding = NamedSharding(Mesh(np.array(devices), ("batch",)), PartitionSpec("batch"))
 
     parts = [] if sink is None else sink
