@@ -610,7 +610,7 @@ def check(args: argparse.Namespace, S) -> _Prepared:
 def run(args: argparse.Namespace, S) -> int:
     """Execute ``bsmc tune`` for system class ``S``."""
     argv = list(sys.argv)
-    cfg, out, plot, fallback = check(args, S)
+    cfg, out, plot, fallback = cli.checked(args, check, S)
     if args.resume:
         from .tuner import TuneError, check_checkpoint
 

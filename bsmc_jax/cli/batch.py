@@ -305,7 +305,7 @@ def check(args: argparse.Namespace, system_cls: Any) -> tuple:
 
 def run(args: argparse.Namespace, system_cls: Any) -> int:
     S = system_cls
-    out, summary_path, plot, checked, ranges, procs = check(args, S)
+    out, summary_path, plot, checked, ranges, procs = common.checked(args, check, S)
     spec = common.spec_of(checked, S)
     if procs is not None:
         join_processes(args, procs)

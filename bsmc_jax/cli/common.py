@@ -373,6 +373,13 @@ def _as_option(message: str) -> str:
     return re.sub(r"\b([a-z_]+)_max\b", lambda m: state_option(m.group(1)) + "-max", message)
 
 
+def checked(args: argparse.Namespace, check: Any, system_cls: Any) -> Any:
+    """What the command's ``check`` found: ``bsmc`` runs it before importing JAX and keeps its
+    result in ``args._checked``; a ``run`` called directly runs it now."""
+    found = getattr(args, "_checked", None)
+    return check(args, system_cls) if found is None else found
+
+
 def check_gains(args: argparse.Namespace, system_cls: Any, option: str = "--gains") -> Any:
     """The gains file of ``option`` checked without JAX (``None`` when none is given); a bad
     file, or one for another system, is bad input."""

@@ -112,8 +112,9 @@ def main(argv: list[str] | None = None) -> int:
         command = command[args.command]
         args._argv = argv  # which options were given (a replay refuses contradicting ones)
         if hasattr(command, "check"):
-            # Every error in the options and input files, answered before JAX is imported.
-            command.check(args, system_cls)
+            # Every error in the options and input files, answered before JAX is imported;
+            # ``run`` takes what it found from ``args._checked``.
+            args._checked = command.check(args, system_cls)
         from ..systems import system_class  # the model, and JAX, only now
 
         rc = command.run(args, system_class(system_cls.name))

@@ -377,7 +377,7 @@ def check(args: Any, system_cls: Any) -> tuple:
 
 
 def run(args: Any, system_cls: Any) -> int:
-    names, outdir, checked = check(args, system_cls)
+    names, outdir, checked = common.checked(args, check, system_cls)
     from ..io.gains_file import gains_file_of, load_gains_file
 
     spec = None if checked is None else gains_file_of(checked)

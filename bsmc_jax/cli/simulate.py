@@ -322,7 +322,7 @@ def check(args: argparse.Namespace, system_cls: Any) -> _Prepared:
 
 def run(args: argparse.Namespace, system_cls: Any) -> int:
     S = system_cls
-    replay, checked, x0, disturbance, out, plot, summary_path = check(args, S)
+    replay, checked, x0, disturbance, out, plot, summary_path = common.checked(args, check, S)
     spec = common.spec_of(checked, S)
     ctrl, plant, dtype, label = common.setup(args, spec)
 
