@@ -408,11 +408,6 @@ def spec_of(checked: Any, system_cls: Any) -> Any:
     return GainsFile.for_system(system_cls()) if checked is None else gains_file_of(checked)
 
 
-def load_spec(args: argparse.Namespace, system_cls: Any) -> Any:
-    """The gains file (or the system's defaults); a file for another system is bad input."""
-    return spec_of(check_gains(args, system_cls), system_cls)
-
-
 def warn_disturbance(t_on: float, t_off: float, T: float, what: str = "the disturbance") -> None:
     """Warn (stderr) when a disturbance window ``[t_on, t_off]`` lies outside ``[0, T)``."""
     import sys
