@@ -27,6 +27,12 @@ def _bsmc(*args: str) -> tuple[subprocess.CompletedProcess, float]:
     return res, time.perf_counter() - t0
 
 
+def _run_without_jax(code: str) -> None:
+    """Run ``code`` in a fresh interpreter; its own assertions (JAX absent, ...) must hold."""
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+
+
 def test_help_version_and_option_errors_do_not_import_jax():
     code = (
         "import sys\n"
@@ -42,8 +48,7 @@ def test_help_version_and_option_errors_do_not_import_jax():
         "assert 'jax' not in sys.modules, 'jax was imported'\n"
         "assert 'optax' not in sys.modules and 'matplotlib' not in sys.modules\n"
     )
-    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
-    assert res.returncode == 0, res.stderr
+    _run_without_jax(code)
 
 
 def test_errors_in_input_files_and_settings_are_found_without_jax(tmp_path):
@@ -81,8 +86,7 @@ def test_errors_in_input_files_and_settings_are_found_without_jax(tmp_path):
         "    assert len(err.getvalue().splitlines()) == 1, err.getvalue()\n"
         "assert 'jax' not in sys.modules, 'jax was imported'\n"
     )
-    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
-    assert res.returncode == 0, res.stderr
+    _run_without_jax(code)
 
 
 def test_help_answers_within_a_second_or_so():
