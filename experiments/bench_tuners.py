@@ -21,7 +21,9 @@ Prints one table per system and writes ``--json`` and ``--plot`` (test cost per 
 ``K``, and the tuned schedules of the best scheduled result).
 
 Usage: ``python experiments/bench_tuners.py [--system cart-pole] [--seeds 0 1 2]
-[--knots 1 4 16] [--budget 30] [--json FILE] [--plot FILE.png]``
+[--knots 1 4 16] [--budget 30] [--resample] [--json FILE] [--plot FILE.png]``; ``--resample``
+gives the gradient steps (the gradient method's and the hybrid's) a fresh training batch at
+every step.
 """
 
 from __future__ import annotations
@@ -103,6 +105,10 @@ def run_case(system: str, seed: int, knots: int, args) -> dict:
             base, objective=dataclasses.replace(base.objective, aggregate="cvar", alpha=alpha)
         )
     tuner = Tuner(base)
+    # With --resample the gradient steps (the gradient method's and the hybrid's second
+    # phase) draw a fresh training batch at every step; validation and CMA-ES see the same
+    # batches as without it.
+    gtuner = Tuner(dataclasses.replace(base, resample=True)) if args.resample else tuner
     # The test batch is always scored with the mean objective, whatever was tuned for.
     test_cfg = dataclasses.replace(
         base,
@@ -113,15 +119,16 @@ def run_case(system: str, seed: int, knots: int, args) -> dict:
     tester = Tuner(test_cfg)  # its validation batch is the test batch
     pop = cmaes_population(8 * knots)
     methods = {
-        "gradient": GradientMethod(tuner),
+        "gradient": GradientMethod(gtuner),
         "cmaes": CMAESMethod(tuner),
-        "hybrid": HybridMethod(tuner),
+        "hybrid": HybridMethod(gtuner),
         "random": RandomSearch(tuner, pop, seed),
     }
     methods = {k: v for k, v in methods.items() if k in args.methods}
     t0 = time.perf_counter()
-    for m in methods.values():
-        m.prepare(tuner)
+    own = {k: gtuner if k in ("gradient", "hybrid") else tuner for k in methods}
+    for k, m in methods.items():
+        m.prepare(own[k])
         tuner.compile("evaluate", tuner.place(jnp.zeros((1, knots, 8))), tuner.val)
     compile_s = time.perf_counter() - t0
     clock = dict.fromkeys(methods, 0.0)
@@ -143,7 +150,7 @@ def run_case(system: str, seed: int, knots: int, args) -> dict:
             if clock[name] >= args.budget:
                 continue
             t = time.perf_counter()
-            m.advance(tuner, clock[name] / args.budget)
+            m.advance(own[name], clock[name] / args.budget)
             units[name] += 1
             if units[name] % args.val_every == 0:
                 validate(name, m)
@@ -202,6 +209,11 @@ def main() -> None:
         "--aggregate",
         default="mean",
         help="objective aggregation while tuning (mean or cvar:ALPHA); the test cost is the mean",
+    )
+    ap.add_argument(
+        "--resample",
+        action="store_true",
+        help="gradient steps draw a fresh training batch each step (bsmc tune --resample)",
     )
     ap.add_argument("--json")
     ap.add_argument("--plot")
