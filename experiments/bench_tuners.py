@@ -21,9 +21,9 @@ Prints one table per system and writes ``--json`` and ``--plot`` (test cost per 
 ``K``, and the tuned schedules of the best scheduled result).
 
 Usage: ``python experiments/bench_tuners.py [--system cart-pole] [--seeds 0 1 2]
-[--knots 1 4 16] [--budget 30] [--resample] [--json FILE] [--plot FILE.png]``; ``--resample``
-gives the gradient steps (the gradient method's and the hybrid's) a fresh training batch at
-every step.
+[--knots 1 4 16] [--budget 30] [--resample] [--restarts N] [--json FILE] [--plot FILE.png]``;
+``--resample`` gives the gradient steps (the gradient method's and the hybrid's) a fresh
+training batch at every step, ``--restarts N`` runs N perturbed gradient starts vmapped.
 """
 
 from __future__ import annotations
@@ -109,6 +109,13 @@ def run_case(system: str, seed: int, knots: int, args) -> dict:
     # phase) draw a fresh training batch at every step; validation and CMA-ES see the same
     # batches as without it.
     gtuner = Tuner(dataclasses.replace(base, resample=True)) if args.resample else tuner
+    # With --restarts N the gradient method runs N perturbed starts vmapped together (its
+    # validation keeps the best of them); the hybrid keeps one.
+    rtuner = (
+        Tuner(dataclasses.replace(base, resample=args.resample, restarts=args.restarts))
+        if args.restarts > 1
+        else gtuner
+    )
     # The test batch is always scored with the mean objective, whatever was tuned for.
     test_cfg = dataclasses.replace(
         base,
@@ -119,14 +126,15 @@ def run_case(system: str, seed: int, knots: int, args) -> dict:
     tester = Tuner(test_cfg)  # its validation batch is the test batch
     pop = cmaes_population(8 * knots)
     methods = {
-        "gradient": GradientMethod(gtuner),
+        "gradient": GradientMethod(rtuner),
         "cmaes": CMAESMethod(tuner),
         "hybrid": HybridMethod(gtuner),
         "random": RandomSearch(tuner, pop, seed),
     }
     methods = {k: v for k, v in methods.items() if k in args.methods}
     t0 = time.perf_counter()
-    own = {k: gtuner if k in ("gradient", "hybrid") else tuner for k in methods}
+    own = {"gradient": rtuner, "hybrid": gtuner}
+    own = {k: own.get(k, tuner) for k in methods}
     for k, m in methods.items():
         m.prepare(own[k])
         tuner.compile("evaluate", tuner.place(jnp.zeros((1, knots, 8))), tuner.val)
@@ -214,6 +222,12 @@ def main() -> None:
         "--resample",
         action="store_true",
         help="gradient steps draw a fresh training batch each step (bsmc tune --resample)",
+    )
+    ap.add_argument(
+        "--restarts",
+        type=int,
+        default=1,
+        help="perturbed starts the gradient method runs vmapped together (bsmc tune --restarts)",
     )
     ap.add_argument("--json")
     ap.add_argument("--plot")

@@ -41,8 +41,10 @@ _WINDOWS = 3
 class SignalAccumulator(NamedTuple):
     """Running state of :func:`signal_metrics` for every (window, output) pair at once.
 
-    Each field has shape ``(K,)``, ``K = 3 × outputs``, window-major: one fused update per
-    field per step, whatever the number of outputs and windows, instead of one per pair."""
+    The fields a settling time needs have shape ``(K,)``, ``K = 3 × outputs``, window-major;
+    the others (extremes, peaks, rise and peak times) shape ``(R,)``, ``R = 2 × outputs``: the
+    recovery window reports only its settling time, so nothing else is carried for it. One
+    fused update per field per step, whatever the number of outputs and windows."""
 
     started: Array
     e_a: Array
@@ -59,9 +61,12 @@ class SignalAccumulator(NamedTuple):
     settle: Settling
 
 
-def _acc_init(dtype, K: int) -> SignalAccumulator:
+def _acc_init(dtype, K: int, R: int) -> SignalAccumulator:
     def c(v):
         return jnp.full((K,), v, dtype)
+
+    def r(v):
+        return jnp.full((R,), v, dtype)
 
     settle = settling_init(dtype)
     return SignalAccumulator(
@@ -69,14 +74,14 @@ def _acc_init(dtype, K: int) -> SignalAccumulator:
         e_a=c(0.0),
         t_a=c(0.0),
         band=c(0.0),
-        e_max=c(-jnp.inf),
-        e_min=c(jnp.inf),
-        P=c(-1.0),
-        t_P=c(jnp.nan),
-        t_in90=c(jnp.nan),
-        t_in10=c(jnp.nan),
-        opp=c(-1.0),
-        t_opp=c(jnp.nan),
+        e_max=r(-jnp.inf),
+        e_min=r(jnp.inf),
+        P=r(-1.0),
+        t_P=r(jnp.nan),
+        t_in90=r(jnp.nan),
+        t_in10=r(jnp.nan),
+        opp=r(-1.0),
+        t_opp=r(jnp.nan),
         settle=Settling(
             any_out=jnp.broadcast_to(settle.any_out, (K,)),
             t_after_out=c(jnp.nan),
@@ -92,48 +97,56 @@ def _acc_update(
     start = w & ~acc.started
     e_a = jnp.where(start, e, acc.e_a)
     a = jnp.abs(e)
-    abs_ea = jnp.abs(e_a)
     band = jnp.where(start, jnp.maximum(0.02 * a, b_abs), acc.band)
-    new_peak = w & (a > acc.P)
-    opp = w & (e * jnp.sign(e_a) < 0) & (a > acc.opp)
+    # The first R pairs (transient and disturbance windows) also track their shape.
+    R = acc.P.shape[0]
+    wr, er, ar, e_ar = w[:R], e[:R], a[:R], e_a[:R]
+    abs_ea = jnp.abs(e_ar)
+    new_peak = wr & (ar > acc.P)
+    opp = wr & (er * jnp.sign(e_ar) < 0) & (ar > acc.opp)
     nan = jnp.isnan
     return SignalAccumulator(
         started=acc.started | w,
         e_a=e_a,
         t_a=jnp.where(start, t, acc.t_a),
         band=band,
-        e_max=jnp.where(w, jnp.maximum(acc.e_max, e), acc.e_max),
-        e_min=jnp.where(w, jnp.minimum(acc.e_min, e), acc.e_min),
-        P=jnp.where(new_peak, a, acc.P),
+        e_max=jnp.where(wr, jnp.maximum(acc.e_max, er), acc.e_max),
+        e_min=jnp.where(wr, jnp.minimum(acc.e_min, er), acc.e_min),
+        P=jnp.where(new_peak, ar, acc.P),
         t_P=jnp.where(new_peak, t, acc.t_P),
-        t_in90=jnp.where(w & nan(acc.t_in90) & (a <= 0.9 * abs_ea), t, acc.t_in90),
-        t_in10=jnp.where(w & nan(acc.t_in10) & (a <= 0.1 * abs_ea), t, acc.t_in10),
-        opp=jnp.where(opp, a, acc.opp),
+        t_in90=jnp.where(wr & nan(acc.t_in90) & (ar <= 0.9 * abs_ea), t, acc.t_in90),
+        t_in10=jnp.where(wr & nan(acc.t_in10) & (ar <= 0.1 * abs_ea), t, acc.t_in10),
+        opp=jnp.where(opp, ar, acc.opp),
         t_opp=jnp.where(opp, t, acc.t_opp),
         settle=settling_update(acc.settle, w, t_next, a, band),
     )
 
 
-def _acc_finish(acc: SignalAccumulator, t_rest10: Array, t_rest90: Array) -> SignalMetrics:
-    """The metrics of every pair, each field of shape ``(K,)``."""
+def _acc_finish(
+    acc: SignalAccumulator, t_rest10: Array, t_rest90: Array
+) -> tuple[SignalMetrics, Array]:
+    """The metrics of the first ``R`` pairs (each field of shape ``(R,)``) and the settling
+    time of every pair (``(K,)``)."""
     nan = jnp.asarray(jnp.nan, acc.P.dtype)
-    displaced = jnp.abs(acc.e_a) >= 0.1 * acc.P
+    R = acc.P.shape[0]
+    settling = jnp.where(acc.started, settling_hard(acc.settle, acc.t_a), nan)
+    started, e_a, t_a = acc.started[:R], acc.e_a[:R], acc.t_a[:R]
+    displaced = jnp.abs(e_a) >= 0.1 * acc.P
     rise = jnp.where(displaced, acc.t_in10 - acc.t_in90, t_rest90 - t_rest10)
-    peak = jnp.where(
-        displaced, jnp.where(acc.opp >= 0, acc.t_opp - acc.t_a, nan), acc.t_P - acc.t_a
-    )
+    peak = jnp.where(displaced, jnp.where(acc.opp >= 0, acc.t_opp - t_a, nan), acc.t_P - t_a)
 
     def win(v):
-        return jnp.where(acc.started, v, nan)
+        return jnp.where(started, v, nan)
 
-    return SignalMetrics(
+    shaped = SignalMetrics(
         overshoot=win(acc.e_max),
         undershoot=win(acc.e_min),
         rise_time=win(rise),
         peak_time=win(peak),
-        settling_time=win(settling_hard(acc.settle, acc.t_a)),
+        settling_time=settling[:R],
         peak_abs=win(acc.P),
     )
+    return shaped, settling
 
 
 class _Streams(NamedTuple):
@@ -198,7 +211,7 @@ def stream_metrics(
         signals = _acc_update(streams.signals, w, smp.t, t_next, e, b_abs)
         return _Streams(signals=signals, u=input_update(streams.u, smp.u, dt, applied, i == 0))
 
-    streams0 = _Streams(signals=_acc_init(dtype, K), u=input_init(dtype))
+    streams0 = _Streams(signals=_acc_init(dtype, K, n_rise), u=input_init(dtype))
     C = max(1, math.ceil(n / N_SEGMENTS))
     n_full, rem = divmod(n, C)
 
@@ -251,16 +264,13 @@ def stream_metrics(
     crossings = jax.vmap(first_crossing)(jnp.concatenate([ks, ks]), levels)
     t10, t90 = crossings[:n_rise], crossings[n_rise:]
 
-    zeros = jnp.zeros((K - n_rise,), dtype)
-    done = _acc_finish(
-        streams.signals, jnp.concatenate([t10, zeros]), jnp.concatenate([t90, zeros])
-    )
-    sig = [jax.tree.map(lambda v, k=k: v[k], done) for k in range(K)]
+    shaped, settling = _acc_finish(streams.signals, t10, t90)
+    sig = [jax.tree.map(lambda v, k=k: v[k], shaped) for k in range(n_rise)]
     metrics = TrajectoryMetrics(
         names=tuple(o.name for o in outputs),
         signals=tuple(sig[:n_out]),
-        disturbance=tuple(sig[n_out : 2 * n_out]),
-        recovery_time=tuple(m.settling_time for m in sig[2 * n_out :]),
+        disturbance=tuple(sig[n_out:]),
+        recovery_time=tuple(settling[k] for k in range(n_rise, K)),
         input=input_readout(streams.u),
     )
     return StreamResult(
