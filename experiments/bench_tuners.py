@@ -74,6 +74,26 @@ class RandomSearch:
         return self.best[1][None]
 
 
+def averaged(method, beta: float):
+    """``method`` (a gradient method) whose candidates also include the exponential moving
+    average of its iterates, ``z̄ ← β z̄ + (1 − β) z`` after every step (Polyak averaging)."""
+
+    class Averaged(type(method)):
+        def advance(self, tuner, progress):
+            out = super().advance(tuner, progress)
+            z = np.asarray(self.state.z)
+            self.avg = z if self.avg is None else beta * self.avg + (1.0 - beta) * z
+            return out
+
+        def candidates(self):
+            z = np.asarray(self.state.z)
+            return z if self.avg is None else np.concatenate([z, self.avg])
+
+    method.__class__ = Averaged
+    method.avg = None
+    return method
+
+
 def run_case(system: str, seed: int, knots: int, args) -> dict:
     """All methods for one seed and one ``K``, interleaved; returns their scores."""
     from tuning.tuner import (
@@ -126,7 +146,9 @@ def run_case(system: str, seed: int, knots: int, args) -> dict:
     tester = Tuner(test_cfg)  # its validation batch is the test batch
     pop = cmaes_population(8 * knots)
     methods = {
-        "gradient": GradientMethod(rtuner),
+        "gradient": (
+            averaged(GradientMethod(rtuner), args.ema) if args.ema else GradientMethod(rtuner)
+        ),
         "cmaes": CMAESMethod(tuner),
         "hybrid": HybridMethod(gtuner),
         "random": RandomSearch(tuner, pop, seed),
@@ -138,6 +160,9 @@ def run_case(system: str, seed: int, knots: int, args) -> dict:
     for k, m in methods.items():
         m.prepare(own[k])
         tuner.compile("evaluate", tuner.place(jnp.zeros((1, knots, 8))), tuner.val)
+    if args.ema and "gradient" in methods:  # the iterate(s) and their average, validated together
+        n_cand = 2 * args.restarts
+        tuner.compile("evaluate", tuner.place(jnp.zeros((n_cand, knots, 8))), tuner.val)
     compile_s = time.perf_counter() - t0
     clock = dict.fromkeys(methods, 0.0)
     units = dict.fromkeys(methods, 0)
@@ -228,6 +253,12 @@ def main() -> None:
         type=int,
         default=1,
         help="perturbed starts the gradient method runs vmapped together (bsmc tune --restarts)",
+    )
+    ap.add_argument(
+        "--ema",
+        type=float,
+        default=0.0,
+        help="also validate the gradient iterates' moving average with this β (0: off)",
     )
     ap.add_argument("--json")
     ap.add_argument("--plot")
