@@ -74,24 +74,25 @@ class RandomSearch:
         return self.best[1][None]
 
 
-def averaged(method, beta: float):
-    """``method`` (a gradient method) whose candidates also include the exponential moving
-    average of its iterates, ``z̄ ← β z̄ + (1 − β) z`` after every step (Polyak averaging)."""
+class Averaged:
+    """A gradient method whose candidates also include the exponential moving average of its
+    iterates, ``z̄ ← β z̄ + (1 − β) z`` after every step (Polyak averaging)."""
 
-    class Averaged(type(method)):
-        def advance(self, tuner, progress):
-            out = super().advance(tuner, progress)
-            z = np.asarray(self.state.z)
-            self.avg = z if self.avg is None else beta * self.avg + (1.0 - beta) * z
-            return out
+    def __init__(self, method, beta: float):
+        self.method, self.beta, self.avg = method, beta, None
 
-        def candidates(self):
-            z = np.asarray(self.state.z)
-            return z if self.avg is None else np.concatenate([z, self.avg])
+    def prepare(self, tuner) -> None:
+        self.method.prepare(tuner)
 
-    method.__class__ = Averaged
-    method.avg = None
-    return method
+    def advance(self, tuner, progress: float):
+        out = self.method.advance(tuner, progress)
+        z = np.asarray(self.method.state.z)
+        self.avg = z if self.avg is None else self.beta * self.avg + (1.0 - self.beta) * z
+        return out
+
+    def candidates(self) -> np.ndarray:
+        z = np.asarray(self.method.candidates())
+        return z if self.avg is None else np.concatenate([z, self.avg])
 
 
 def run_case(system: str, seed: int, knots: int, args) -> dict:
@@ -147,7 +148,7 @@ def run_case(system: str, seed: int, knots: int, args) -> dict:
     pop = cmaes_population(8 * knots)
     methods = {
         "gradient": (
-            averaged(GradientMethod(rtuner), args.ema) if args.ema else GradientMethod(rtuner)
+            Averaged(GradientMethod(rtuner), args.ema) if args.ema else GradientMethod(rtuner)
         ),
         "cmaes": CMAESMethod(tuner),
         "hybrid": HybridMethod(gtuner),
@@ -310,15 +311,18 @@ def summarize(results, args) -> None:
         )
     for seed in args.seeds:
         rs = {r["knots"]: r for r in results if r["seed"] == seed}
-        best_const = min(rs[1][m]["test_cost"] for m in args.methods) if 1 in rs else math.nan
         kmax = max(args.knots)
-        if kmax in rs and "gradient" in args.methods and "cmaes" in args.methods:
+        parts = []
+        if kmax > 1 and kmax in rs and {"gradient", "cmaes"} <= set(args.methods):
             g, c = rs[kmax]["gradient"]["test_cost"], rs[kmax]["cmaes"]["test_cost"]
+            parts.append(f"K = {kmax} gradient vs CMA-ES {100 * (g - c) / c:+.1f} %")
+        if 1 in rs and any(k > 1 for k in rs):
+            best_const = min(rs[1][m]["test_cost"] for m in args.methods)
             best_sched = min(rs[k][m]["test_cost"] for k in rs if k > 1 for m in args.methods)
-            print(
-                f"seed {seed}: K = {kmax} gradient vs CMA-ES {100 * (g - c) / c:+.1f} %; best "
-                f"scheduled vs best constant {100 * (best_sched - best_const) / best_const:+.1f} %"
-            )
+            change = 100 * (best_sched - best_const) / best_const
+            parts.append(f"best scheduled vs best constant {change:+.1f} %")
+        if parts:
+            print(f"seed {seed}: " + "; ".join(parts))
 
 
 def plot(results, args) -> None:
