@@ -157,8 +157,11 @@ def bsmc_control(ctrl: BSMC, x: ArrayLike, t: ArrayLike) -> ControlOutput:
         origin instead and ``ok`` is False, so no NaN leaves this function.
     """
     system = ctrl.system
-    x = jnp.asarray(x)
-    dtype = x.dtype  # the state's precision rules; gains given in float64 follow it
+    # The state as its four components (a 4-vector or a tuple of them): under ``vmap`` a
+    # stacked state is a (batch, 4) array whose columns every reverse-mode step would gather
+    # and scatter again.
+    x = _unstack(x)
+    dtype = jnp.result_type(*x)  # the state's precision rules; gains given in float64 follow it
     gains = ctrl.gains
     if isinstance(gains, ScheduledGains):
         # A frozen schedule: the gains at this state, constants for the derivatives below.
@@ -170,7 +173,7 @@ def bsmc_control(ctrl: BSMC, x: ArrayLike, t: ArrayLike) -> ControlOutput:
     t = jnp.asarray(t, dtype=dtype)
 
     ok = system.in_domain(x)
-    x = jnp.where(ok, x, jnp.zeros_like(x))
+    x = tuple(jnp.where(ok, c, jnp.zeros_like(c)) for c in x)
     xi = _unstack(system.to_regular(x))
     closed_form = generated_law(ctrl)
     if closed_form is not None:

@@ -133,7 +133,7 @@ class Carry(NamedTuple):
     """The closed loop's state between steps."""
 
     x: tuple[Array, ...]  # the state's components (stack them for the state vector)
-    waves: tuple[Array, Array]  # (cos, sin) of the scenario's sinusoid angles at this step
+    waves: tuple[tuple, tuple]  # (cos, sin) of each of the scenario's sinusoid angles, this step
     diverged: Array
     status: Array  # the divergence reason (Status), 0 while live
     bound: Array
@@ -259,16 +259,17 @@ def closed_loop(
     def rates(x: tuple, u: Array, t: Array, cos_waves: Array) -> tuple:
         force, d2, d4 = scenario.forcing(t, cos_waves)
         if features.deltas:
-            return tuple(true_plant.dynamics(jnp.stack(x), u + force, d2, d4))
-        return tuple(true_plant.dynamics(jnp.stack(x), u + force))
+            return jax.lax.unstack(true_plant.dynamics(x, u + force, d2, d4))
+        return jax.lax.unstack(true_plant.dynamics(x, u + force))
 
     def control(x: tuple, t: Array, noise: Array | None) -> tuple[Array, ControlOutput]:
-        x = jnp.stack(x)
-        out = controller(x if noise is None else x + noise, t)
+        if noise is not None:
+            x = tuple(c + n for c, n in zip(x, jax.lax.unstack(noise), strict=True))
+        out = controller(x, t)
         return jnp.clip(out.u, -u_max, u_max), out
 
     def advance(
-        x: tuple, t: Array, u: Array, noise: Array | None, waves: tuple[Array, Array]
+        x: tuple, t: Array, u: Array, noise: Array | None, waves: tuple[tuple, tuple]
     ) -> tuple[tuple, Array, tuple[Array, Array]]:
         """RK4 step; returns the new state, whether the law stayed in its domain, and the
         sinusoids' (cos, sin) at the next step.
@@ -362,7 +363,7 @@ def closed_loop(
         [jnp.abs(x0[j]) >= b for j, b in zip(bounded, bound_values, strict=True)],
     )
     init = Carry(
-        x=tuple(x0[j] for j in range(x0.shape[0])),
+        x=tuple(jax.lax.unstack(x0)),
         waves=(jnp.cos(alpha), jnp.sin(alpha)),
         diverged=bad0,
         status=jnp.where(bad0, code0, jnp.int32(Status.OK)),

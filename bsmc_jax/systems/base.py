@@ -101,7 +101,8 @@ class System(SystemInfo, abc.ABC):
 
     def in_domain(self, x: Array) -> Array:
         """Boolean: is ``x`` finite and inside the law's domain (:attr:`domain`)?"""
-        ok = jnp.all(jnp.isfinite(x))
+        x = unstack(x)
+        ok = all_finite(x)
         for i, (lo, hi) in enumerate(self.domain):
             if lo > -math.inf:
                 ok = ok & (x[i] > lo)
@@ -149,7 +150,22 @@ class TanProduct:
         return fm.arctan(v / self.Gamma1(xi[2], z2_hat))
 
 
-def unstack(v: Array) -> tuple[Array, Array, Array, Array]:
+def all_finite(x: tuple) -> Array:
+    """Boolean: are all of a state's components finite?"""
+    ok = jnp.isfinite(x[0])
+    for c in x[1:]:
+        ok = ok & jnp.isfinite(c)
+    return ok
+
+
+def unstack(v: Any) -> tuple[Array, Array, Array, Array]:
     """A 4-vector as four scalars, so that XLA sees one value of each coordinate (and computes
-    each ``sin``/``cos`` of it once) instead of slices of many different stacked arrays."""
-    return v[0], v[1], v[2], v[3]
+    each ``sin``/``cos`` of it once) instead of slices of many different stacked arrays.
+
+    ``lax.unstack`` rather than ``v[0], ..., v[3]``: its transpose is one ``stack`` of the four
+    cotangents, where indexing transposes to four zero-padded 4-vectors summed, which XLA
+    compiles to a chain of small kernels in every reverse-mode step. A tuple is returned as is.
+    """
+    if isinstance(v, tuple):
+        return tuple(jnp.asarray(c) for c in v)
+    return jax.lax.unstack(jnp.asarray(v))

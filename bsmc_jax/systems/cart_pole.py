@@ -17,7 +17,7 @@ from jax import Array
 from jax.typing import ArrayLike
 
 from .. import fastmath as fm
-from .base import System, TanProduct
+from .base import System, TanProduct, all_finite, unstack
 from .catalog import TABLE1_ETA as TABLE1_ETA
 from .catalog import TABLE1_GAMMA as TABLE1_GAMMA
 from .catalog import CartPoleInfo
@@ -88,8 +88,7 @@ def cart_pole_dynamics(
     Returns:
         ``(ṗ, p̈, θ̇, θ̈)``, shape ``(4,)``.
     """
-    x = jnp.asarray(x)
-    _, p_dot, theta, theta_dot = x[0], x[1], x[2], x[3]
+    _, p_dot, theta, theta_dot = unstack(x)
     M, m, l, g = params.M, params.m, params.l, params.g
     s, c = fm.sin(theta), fm.cos(theta)
     inv_r = 1.0 / (4.0 / 3.0 * (M + m) - m * c * c)  # 1/ρ(θ), one division shared
@@ -108,8 +107,7 @@ def total_energy(params: CartPoleParams, x: ArrayLike) -> Array:
 
     ``E = ½(M+m)ṗ² + m l cosθ ṗ θ̇ + (2/3) m l² θ̇² + m g l cosθ``.
     """
-    x = jnp.asarray(x)
-    p_dot, theta, theta_dot = x[1], x[2], x[3]
+    _, p_dot, theta, theta_dot = unstack(x)
     M, m, l, g = params.M, params.m, params.l, params.g
     c = fm.cos(theta)
     kinetic = (
@@ -148,8 +146,7 @@ class CartPole(CartPoleInfo, TanProduct, System):
         return total_energy(self.params, x)
 
     def to_regular(self, x: ArrayLike) -> Array:
-        x = jnp.asarray(x)
-        p, p_dot, theta, theta_dot = x[0], x[1], x[2], x[3]
+        p, p_dot, theta, theta_dot = unstack(x)
         l = self.params.l
         s, c = fm.sin(theta), fm.cos(theta)
         y1 = p + 4.0 * l / 3.0 * fm.log((1.0 + s) / c)
@@ -157,8 +154,7 @@ class CartPole(CartPoleInfo, TanProduct, System):
         return jnp.stack([y1, y2, theta, theta_dot])
 
     def from_regular(self, xi: ArrayLike) -> Array:
-        xi = jnp.asarray(xi)
-        y1, y2, theta, theta_dot = xi[0], xi[1], xi[2], xi[3]
+        y1, y2, theta, theta_dot = unstack(xi)
         l = self.params.l
         s, c = fm.sin(theta), fm.cos(theta)
         p = y1 - 4.0 * l / 3.0 * fm.log((1.0 + s) / c)
@@ -187,7 +183,8 @@ class CartPole(CartPoleInfo, TanProduct, System):
         return U - P.m * P.l * xi[3] ** 2 * fm.sin(xi[2])
 
     def in_domain(self, x: Array) -> Array:
-        return jnp.all(jnp.isfinite(x)) & (jnp.abs(x[2]) < 0.5 * jnp.pi)
+        x = unstack(x)
+        return all_finite(x) & (jnp.abs(x[2]) < 0.5 * jnp.pi)
 
 
 def paper_scenario(

@@ -20,7 +20,7 @@ from jax import Array
 from jax.typing import ArrayLike
 
 from .. import fastmath as fm
-from .base import System, TanProduct
+from .base import System, TanProduct, unstack
 from .catalog import CRANE_ETA as CRANE_ETA
 from .catalog import CRANE_GAMMA as CRANE_GAMMA
 from .catalog import CraneInfo
@@ -71,8 +71,7 @@ def crane_dynamics(
         delta2: unmatched perturbation of ``ẏ2`` [m/s²].
         delta4: matched perturbation of ``φ̈`` [rad/s²].
     """
-    x = jnp.asarray(x)
-    p_dot, phi, phi_dot = x[1], x[2], x[3]
+    _, p_dot, phi, phi_dot = unstack(x)
     M, m, l, g = params.M, params.m, params.l, params.g
     s, c = fm.sin(phi), fm.cos(phi)
     inv_r = 1.0 / (M + m * s * s)
@@ -85,8 +84,7 @@ def crane_dynamics(
 
 def crane_energy(params: CraneParams, x: ArrayLike) -> Array:
     """``E = ½(M+m)ṗ² + m l cosφ ṗ φ̇ + ½ m l² φ̇² − m g l cosφ`` [J]."""
-    x = jnp.asarray(x)
-    p_dot, phi, phi_dot = x[1], x[2], x[3]
+    _, p_dot, phi, phi_dot = unstack(x)
     M, m, l, g = params.M, params.m, params.l, params.g
     c = fm.cos(phi)
     return (
@@ -124,15 +122,13 @@ class Crane(CraneInfo, TanProduct, System):
         return crane_energy(self.params, x)
 
     def to_regular(self, x: ArrayLike) -> Array:
-        x = jnp.asarray(x)
-        p, p_dot, phi, phi_dot = x[0], x[1], x[2], x[3]
+        p, p_dot, phi, phi_dot = unstack(x)
         l = self.params.l
         s, c = fm.sin(phi), fm.cos(phi)
         return jnp.stack([p + l * fm.log((1.0 + s) / c), p_dot + l * phi_dot / c, phi, phi_dot])
 
     def from_regular(self, xi: ArrayLike) -> Array:
-        xi = jnp.asarray(xi)
-        y1, y2, phi, phi_dot = xi[0], xi[1], xi[2], xi[3]
+        y1, y2, phi, phi_dot = unstack(xi)
         l = self.params.l
         s, c = fm.sin(phi), fm.cos(phi)
         return jnp.stack([y1 - l * fm.log((1.0 + s) / c), y2 - l * phi_dot / c, phi, phi_dot])

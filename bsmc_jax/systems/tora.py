@@ -22,7 +22,7 @@ from jax import Array
 from jax.typing import ArrayLike
 
 from .. import fastmath as fm
-from .base import System
+from .base import System, unstack
 from .catalog import TORA_ETA as TORA_ETA
 from .catalog import TORA_GAMMA as TORA_GAMMA
 from .catalog import ToraInfo
@@ -72,8 +72,7 @@ def tora_dynamics(
     The regular-form perturbations enter as ``θ̈ += δ4`` and
     ``ẍ += δ2 − m e cosθ δ4 / (M + m)``.
     """
-    x = jnp.asarray(x)
-    pos, vel, theta, theta_dot = x[0], x[1], x[2], x[3]
+    pos, vel, theta, theta_dot = unstack(x)
     P = params
     s, c = fm.sin(theta), fm.cos(theta)
     me = P.m * P.e
@@ -89,8 +88,7 @@ def tora_dynamics(
 
 def tora_energy(params: ToraParams, x: ArrayLike) -> Array:
     """``E = ½(M+m)ẋ² + m e cosθ ẋ θ̇ + ½(I + m e²) θ̇² + ½ k x²`` [J]."""
-    x = jnp.asarray(x)
-    pos, vel, theta, theta_dot = x[0], x[1], x[2], x[3]
+    pos, vel, theta, theta_dot = unstack(x)
     P = params
     return (
         0.5 * (P.M + P.m) * vel**2
@@ -146,16 +144,16 @@ class Tora(ToraInfo, System):
         return self.a * self.mu
 
     def to_regular(self, x: ArrayLike) -> Array:
-        x = jnp.asarray(x)
+        pos, vel, theta, theta_dot = unstack(x)
         mu = self.mu
-        return jnp.stack([x[0] + mu * fm.sin(x[2]), x[1] + mu * x[3] * fm.cos(x[2]), x[2], x[3]])
+        s, c = fm.sin(theta), fm.cos(theta)
+        return jnp.stack([pos + mu * s, vel + mu * theta_dot * c, theta, theta_dot])
 
     def from_regular(self, xi: ArrayLike) -> Array:
-        xi = jnp.asarray(xi)
+        y1, y2, theta, theta_dot = unstack(xi)
         mu = self.mu
-        return jnp.stack(
-            [xi[0] - mu * fm.sin(xi[2]), xi[1] - mu * xi[3] * fm.cos(xi[2]), xi[2], xi[3]]
-        )
+        s, c = fm.sin(theta), fm.cos(theta)
+        return jnp.stack([y1 - mu * s, y2 - mu * theta_dot * c, theta, theta_dot])
 
     def y2_drift(self, xi) -> Array:
         return -self.a * xi[0] + self.b * fm.sin(xi[2])
