@@ -170,12 +170,20 @@ def run_case(system: str, seed: int, knots: int, args) -> dict:
     best = {k: (math.inf, None) for k in methods}
     trace = {k: [] for k in methods}
 
+    stale = dict.fromkeys(methods, 0)  # validations since the last new best
+
     def validate(name, m):
         z = np.asarray(m.candidates())
         J = np.asarray(tuner.evaluate(z, tuner.val)[0])
         k = int(np.nanargmin(np.where(np.isfinite(J), J, np.inf)))
         if J[k] < best[name][0]:
             best[name] = (float(J[k]), z[k])
+            stale[name] = 0
+        else:
+            stale[name] += 1
+        if args.revert and name == "gradient" and stale[name] >= args.revert:
+            m.restart_from(own[name], best[name][1])  # back to the best, half the rate
+            stale[name] = 0
 
     for name, m in methods.items():  # the start, outside the clocks
         validate(name, m)
@@ -261,9 +269,18 @@ def main() -> None:
         default=0.0,
         help="also validate the gradient iterates' moving average with this β (0: off)",
     )
+    ap.add_argument(
+        "--revert",
+        type=int,
+        default=0,
+        help="after this many validations without a new best, the gradient method goes back "
+        "to its best gains with a fresh Adam state and half the learning rate (0: off)",
+    )
     ap.add_argument("--json")
     ap.add_argument("--plot")
     args = ap.parse_args()
+    if args.revert and args.ema:
+        ap.error("--revert and --ema cannot be combined")
     from bsmc_jax.cli.common import configure_host_devices
 
     configure_host_devices()

@@ -437,6 +437,7 @@ class GradientMethod:
 
     def __init__(self, tuner: Tuner, lbfgs: bool = False, state: TrainState | None = None):
         self.lbfgs = lbfgs
+        self.lr_scale = 1.0  # times the scheduled learning rate (see restart_from)
         self.state = (
             state
             if state is not None
@@ -451,11 +452,21 @@ class GradientMethod:
         if self.lbfgs:
             self.state, J, finite = tuner.lbfgs_step(self.state, tuner.train)
         else:
-            self.state, J, finite = tuner.step(self.state, tuner.train, lr_at(tuner.cfg, progress))
+            lr = self.lr_scale * lr_at(tuner.cfg, progress)
+            self.state, J, finite = tuner.step(self.state, tuner.train, lr)
         return float(np.min(np.asarray(J))), bool(np.all(np.asarray(finite)))
 
     def candidates(self) -> jax.Array:
         return self.state.z
+
+    def restart_from(self, tuner: Tuner, z: np.ndarray, lr_factor: float = 0.5) -> None:
+        """Continue from the parameters ``z`` (``(K, 8)``, e.g. the best validated so far)
+        with a fresh optimizer state and the learning rate scaled by ``lr_factor``; the step
+        count (which draws resampled batches) goes on."""
+        theta = np.asarray(to_gains(jnp.asarray(z, tuner.dtype), tuner.cfg.bounds))
+        fresh = tuner.init_state(theta, method="lbfgs" if self.lbfgs else "gradient")
+        self.state = fresh._replace(step=self.state.step)
+        self.lr_scale *= lr_factor
 
 
 def cmaes_population(dim: int) -> int:
