@@ -21,18 +21,19 @@ import sys
 from pathlib import Path
 
 
-def one(tree: Path, cfg: dict) -> dict:
-    env = dict(os.environ, PYTHONPATH=str(tree.resolve()))
-    res = subprocess.run(
-        [sys.executable, str(tree / "experiments" / "bench_batch.py"), "--_one", json.dumps(cfg)],
-        capture_output=True,
-        text=True,
-        env=env,
-        cwd=tree,
-    )
+def run_in_tree(tree: Path, argv: list[str], env: dict | None = None) -> dict:
+    """Run ``python argv...`` in a fresh process with ``tree`` first on the import path and as
+    the working folder; returns the JSON object its last line of output holds."""
+    env = dict(os.environ if env is None else env, PYTHONPATH=str(tree.resolve()))
+    res = subprocess.run([sys.executable, *argv], capture_output=True, text=True, env=env, cwd=tree)
     if res.returncode != 0:
         raise SystemExit(f"{tree}: {res.stderr[-2000:]}")
     return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def one(tree: Path, cfg: dict) -> dict:
+    script = str(tree / "experiments" / "bench_batch.py")
+    return run_in_tree(tree, [script, "--_one", json.dumps(cfg)])
 
 
 def main() -> None:

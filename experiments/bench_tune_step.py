@@ -22,13 +22,12 @@ constant gains of every tree; an older tuner without schedules always runs K = 1
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import statistics
-import subprocess
-import sys
 from pathlib import Path
+
+from bench_ab import run_in_tree
 
 # Runs inside each tree's own process; uses only the tuner API every version has had.
 _ONE = r"""
@@ -61,17 +60,8 @@ def one(tree: Path, knots: int, steps: int) -> dict:
     flags = os.environ.get("XLA_FLAGS", "")
     if "xla_force_host_platform_device_count" not in flags:
         flags = f"{flags} --xla_force_host_platform_device_count={os.cpu_count()}".strip()
-    env = dict(os.environ, PYTHONPATH=str(tree.resolve()), XLA_FLAGS=flags)
-    res = subprocess.run(
-        [sys.executable, "-c", _ONE, str(knots), str(steps)],
-        capture_output=True,
-        text=True,
-        env=env,
-        cwd=tree,
-    )
-    if res.returncode != 0:
-        raise SystemExit(f"{tree}: {res.stderr[-2000:]}")
-    return json.loads(res.stdout.strip().splitlines()[-1])
+    env = dict(os.environ, XLA_FLAGS=flags)
+    return run_in_tree(tree, ["-c", _ONE, str(knots), str(steps)], env)
 
 
 def main() -> None:
