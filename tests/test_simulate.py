@@ -238,3 +238,28 @@ def test_a_traced_start_outside_the_domain_ends_the_run_at_t0():
     assert np.all(np.isfinite(np.asarray(out.x)))
     nan = run(jnp.array([0.0, jnp.nan, 0.1, 0.0]))
     assert Status(int(nan.status)) == Status.NON_FINITE
+
+
+def test_a_controller_function_gets_the_state_vector_and_bsmc_the_same_result():
+    """A plain ``(x, t)`` controller is passed the state as one vector; BSMC, which takes the
+    state's components, gives the same closed loop as when called through such a function."""
+    from bsmc_jax import Features, closed_loop
+
+    shapes = []
+
+    def as_function(x, t):
+        shapes.append(jnp.shape(x) if isinstance(x, jax.Array) else type(x).__name__)
+        return BSMC()(x, t)
+
+    def run(ctrl):
+        init, step, _ = closed_loop(
+            ctrl, paper_scenario(0.5), CartPole(), Limits(), dt=DT, mode="sampled",
+            features=Features(deltas=True, noise=False),
+        )  # fmt: skip
+        scan = jax.jit(lambda c: jax.lax.scan(lambda c, i: step(c, i), c, jnp.arange(500)))
+        return scan(init)[1]
+
+    direct, wrapped = run(BSMC()), run(as_function)
+    assert shapes and all(s == (4,) for s in shapes)
+    np.testing.assert_allclose(wrapped.x, direct.x, rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(wrapped.u, direct.u, rtol=1e-12, atol=1e-14)

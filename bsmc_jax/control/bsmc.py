@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable
-from typing import NamedTuple
+from typing import ClassVar, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -101,6 +101,9 @@ class BSMC:
         default=None, metadata={"static": True}
     )
     law: str = dataclasses.field(default="auto", metadata={"static": True})
+    # The simulator may pass the state as the tuple of its four components (see
+    # ``bsmc_jax.sim.loop.Controller``).
+    takes_components: ClassVar[bool] = True
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:

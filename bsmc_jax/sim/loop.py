@@ -28,6 +28,10 @@ from .limits import num_steps as num_steps
 from .scenario import Scenario
 
 Controller = Callable[[Array, Array], ControlOutput]
+"""A control law ``(x, t) -> ControlOutput`` of the state vector ``x`` and the time. A
+controller whose class sets ``takes_components = True`` is passed ``x`` as the tuple of its
+components instead, so that the batched reverse-mode gradient never stacks the state into a
+``(batch, n)`` array (:class:`~bsmc_jax.BSMC` does)."""
 
 
 class Status(enum.IntEnum):
@@ -133,7 +137,7 @@ class Carry(NamedTuple):
     """The closed loop's state between steps."""
 
     x: tuple[Array, ...]  # the state's components (stack them for the state vector)
-    waves: tuple[tuple, tuple]  # (cos, sin) of each of the scenario's sinusoid angles, this step
+    waves: tuple[Array, Array]  # (cos, sin) of the scenario's sinusoid angles at this step
     diverged: Array
     status: Array  # the divergence reason (Status), 0 while live
     bound: Array
@@ -262,14 +266,16 @@ def closed_loop(
             return jax.lax.unstack(true_plant.dynamics(x, u + force, d2, d4))
         return jax.lax.unstack(true_plant.dynamics(x, u + force))
 
+    components = getattr(controller, "takes_components", False)
+
     def control(x: tuple, t: Array, noise: Array | None) -> tuple[Array, ControlOutput]:
         if noise is not None:
             x = tuple(c + n for c, n in zip(x, jax.lax.unstack(noise), strict=True))
-        out = controller(x, t)
+        out = controller(x if components else jnp.stack(x), t)
         return jnp.clip(out.u, -u_max, u_max), out
 
     def advance(
-        x: tuple, t: Array, u: Array, noise: Array | None, waves: tuple[tuple, tuple]
+        x: tuple, t: Array, u: Array, noise: Array | None, waves: tuple[Array, Array]
     ) -> tuple[tuple, Array, tuple[Array, Array]]:
         """RK4 step; returns the new state, whether the law stayed in its domain, and the
         sinusoids' (cos, sin) at the next step.

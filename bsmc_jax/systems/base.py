@@ -164,7 +164,8 @@ def unstack(v: Any) -> tuple[Array, Array, Array, Array]:
 
     ``lax.unstack`` rather than ``v[0], ..., v[3]``: its transpose is one ``stack`` of the four
     cotangents, where indexing transposes to four zero-padded 4-vectors summed, which XLA
-    compiles to a chain of small kernels in every reverse-mode step. A tuple is returned as is.
+    compiles to a chain of small kernels in every reverse-mode step. A tuple's components are
+    returned as arrays.
     """
     if isinstance(v, tuple):
         return tuple(jnp.asarray(c) for c in v)
