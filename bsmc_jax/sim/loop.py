@@ -20,6 +20,7 @@ from jax import Array
 
 from ..control.bsmc import ControlOutput
 from ..systems import CartPole, System
+from ..systems.base import all_finite
 from ..systems.catalog import MODES as MODES
 from .limits import Limits as Limits
 from .limits import _concrete_bounds
@@ -338,7 +339,7 @@ def closed_loop(
         live = ~carry.diverged
         x_next, law_ok, waves = advance(carry.x, t, u, noise, carry.waves)
         exceeded = [jnp.abs(x_next[j]) >= b for j, b in zip(bounded, bound_values, strict=True)]
-        finite = functools.reduce(jnp.logical_and, [jnp.isfinite(v) for v in x_next])
+        finite = all_finite(x_next)
         bad, code, which = verdict(~finite, ~law_ok | ~out.ok, exceeded)
         diverged = carry.diverged | bad
         now = bad & live
