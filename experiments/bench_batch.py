@@ -47,9 +47,14 @@ def _timed(f, repeats: int) -> float:
 
 
 def run_config(B: int, T: float, dt: float, mode: str, dtype: str, repeats: int) -> dict:
-    from bsmc_jax.cli.common import configure_cpu_vector_width, configure_host_devices
+    from bsmc_jax.cli.common import (
+        configure_cpu_loops,
+        configure_cpu_vector_width,
+        configure_host_devices,
+    )
 
     configure_host_devices()  # before JAX starts its backend, as the CLI does
+    configure_cpu_loops()
     configure_cpu_vector_width()
     import jax
     import numpy as np

@@ -25,6 +25,9 @@ import time
 
 
 def one(kind: str, B: int, T: float, dt: float, repeats: int) -> dict:
+    from bsmc_jax.cli.common import configure_cpu_loops
+
+    configure_cpu_loops()  # as the CLI does, before JAX starts its backend
     import jax
 
     jax.config.update("jax_enable_x64", True)

@@ -119,6 +119,8 @@ def run_case(system: str, seed: int, knots: int, args) -> dict:
         budget=args.budget,
         steps=10**9,
         smooth=args.smooth if knots > 1 else 0.0,
+        schedule_variable=args.schedule_variable,
+        schedule_span=args.schedule_span,
     )
     if args.aggregate != "mean":
         alpha = float(args.aggregate.split(":")[1])
@@ -277,14 +279,24 @@ def main() -> None:
         "hybrid in its gradient phase) goes back "
         "to its best gains with a fresh Adam state and half the learning rate (0: off)",
     )
+    ap.add_argument(
+        "--schedule-variable",
+        help="state the scheduled gains follow (default: the system's)",
+    )
+    ap.add_argument(
+        "--schedule-span",
+        type=float,
+        help="largest |variable| the knots reach (default: the system's)",
+    )
     ap.add_argument("--json")
     ap.add_argument("--plot")
     args = ap.parse_args()
     if args.revert and args.ema:
         ap.error("--revert and --ema cannot be combined")
-    from bsmc_jax.cli.common import configure_host_devices
+    from bsmc_jax.cli.common import configure_cpu_loops, configure_host_devices
 
-    configure_host_devices()
+    configure_host_devices()  # as bsmc tune does
+    configure_cpu_loops()
     print(
         f"machine: {platform.node()} ({platform.machine()}, {os.cpu_count()} cores), JAX "
         f"{jax.__version__}, {len(jax.devices())} {jax.devices()[0].platform} devices; "

@@ -52,6 +52,9 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=5)
     args = ap.parse_args()
     os.environ.setdefault("BSMC_HOST_DEVICES", "1")
+    from bsmc_jax.cli.common import configure_cpu_loops
+
+    configure_cpu_loops()  # as the CLI does
 
     import jax
 

@@ -12,7 +12,13 @@ import textwrap
 import pytest
 
 from bsmc_jax.cli import main
-from bsmc_jax.cli.common import BadInput, configure_cpu_vector_width, configure_host_devices
+from bsmc_jax.cli.common import (
+    LOOP_BYTES,
+    BadInput,
+    configure_cpu_loops,
+    configure_cpu_vector_width,
+    configure_host_devices,
+)
 
 FLAG = "--xla_force_host_platform_device_count"
 
@@ -76,9 +82,53 @@ def test_bad_device_count_is_one_line_status_2(monkeypatch, capsys):
     assert err == ["bsmc: error: $BSMC_HOST_DEVICES must be a positive integer, got 'many'"]
 
 
-def _batch(tmp_path, name, devices):
+LOOP_OPTION = "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold"
+
+
+def test_loop_option_is_added_unless_backend_options_are_given(monkeypatch):
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_foo")
+    assert configure_cpu_loops()
+    assert os.environ["XLA_FLAGS"] == f"--xla_cpu_foo {LOOP_OPTION}={LOOP_BYTES}"
+    assert not configure_cpu_loops()
+    assert os.environ["XLA_FLAGS"] == f"--xla_cpu_foo {LOOP_OPTION}={LOOP_BYTES}"
+    monkeypatch.setenv("XLA_FLAGS", f"{LOOP_OPTION}=1024")
+    assert not configure_cpu_loops() and os.environ["XLA_FLAGS"] == f"{LOOP_OPTION}=1024"
+
+
+@pytest.mark.slow
+def test_the_loop_compiled_as_one_function_gives_the_same_batch(tmp_path):
+    # XLA's default limit (1 024 bytes per iteration) against the CLI's: the same metrics, and
+    # the option does act (the CLI's program holds the loop as one small call).
+    csv_d, s_d = _batch(tmp_path, "default", 1, flags=f"{LOOP_OPTION}=1024")
+    csv_c, s_c = _batch(tmp_path, "cli", 1)
+    assert csv_d == csv_c
+    for key, st in s_d["metrics"].items():
+        for k, v in st.items():
+            if v is None:
+                assert s_c["metrics"][key][k] is None
+            else:
+                assert s_c["metrics"][key][k] == pytest.approx(v, rel=1e-12, abs=1e-15), key
+    code = textwrap.dedent(
+        """
+        import jax, jax.numpy as jnp
+        from bsmc_jax.cli.common import configure_cpu_loops
+        configure_cpu_loops()
+        f = jax.jit(lambda x: jax.lax.fori_loop(0, 5, lambda i, y: jnp.sin(y) * y + 1.0, x))
+        print("xla_cpu_small_call" in f.lower(jnp.ones(1000)).compile().as_text())
+        """
+    )
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
+                         timeout=300)  # fmt: skip
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert res.stdout.strip() == "True"
+
+
+def _batch(tmp_path, name, devices, flags=None):
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
     env |= {"BSMC_HOST_DEVICES": str(devices), "BSMC_CACHE_DIR": "off"}
+    if flags is not None:
+        env["XLA_FLAGS"] = flags
     out, summary = tmp_path / f"{name}.csv", tmp_path / f"{name}.json"
     res = subprocess.run(
         [sys.executable, "-m", "bsmc_jax", "batch", "--n", "7", "--T", "1", "--dt", "0.01",

@@ -18,6 +18,11 @@ CACHE_ENV = "BSMC_CACHE_DIR"
 HOST_DEVICES_ENV = "BSMC_HOST_DEVICES"
 _HOST_FLAG = "--xla_force_host_platform_device_count"
 _VECTOR_FLAG = "--xla_cpu_prefer_vector_width"
+_BACKEND_OPTIONS_FLAG = "--xla_backend_extra_options"
+_LOOP_OPTION = "xla_cpu_small_while_loop_byte_threshold"
+#: Bytes one iteration of a loop may move for XLA's CPU backend to compile the whole loop as
+#: one function: far above what any simulation step moves.
+LOOP_BYTES = 10**12
 PLOT_FORMATS = (".png", ".pdf", ".svg")
 
 
@@ -281,6 +286,26 @@ def configure_cpu_vector_width(cpuinfo: str = "/proc/cpuinfo") -> int | None:
         return None
     os.environ["XLA_FLAGS"] = f"{flags} {_VECTOR_FLAG}=512".strip()
     return 512
+
+
+def configure_cpu_loops() -> bool:
+    """Let XLA's CPU backend compile each simulation loop as one function, before JAX starts.
+
+    By default XLA:CPU runs a loop whose iteration moves more than about a kilobyte as one
+    kernel call per fused operation and step, each dispatched by its runtime; a step of the
+    closed loop is 50–230 of them, and at the tuner's batches (32–256 scenarios) dispatch
+    costs about as much as the arithmetic. Raising the option's byte limit to
+    :data:`LOOP_BYTES` makes the loop one compiled function, with the same results
+    (measured speed-ups in ``docs/performance.md``). Options
+    already given in ``$XLA_FLAGS``'s ``--xla_backend_extra_options`` are left alone
+    (``--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=1024`` restores
+    XLA's default). Returns whether the option was set.
+    """
+    flags = os.environ.get("XLA_FLAGS", "")
+    if _BACKEND_OPTIONS_FLAG in flags:
+        return False
+    os.environ["XLA_FLAGS"] = f"{flags} {_BACKEND_OPTIONS_FLAG}={_LOOP_OPTION}={LOOP_BYTES}".strip()
+    return True
 
 
 def configure_host_devices() -> int | None:

@@ -19,6 +19,7 @@ from .common import (
     BadInput,
     Parser,
     catch_interrupts,
+    configure_cpu_loops,
     configure_cpu_vector_width,
     configure_host_devices,
     interrupted,
@@ -91,6 +92,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         catch_interrupts()
         configure_host_devices()
+        configure_cpu_loops()
         # Wider vectors speed up a batch but slow the tuner's small-batch gradient
         # (measured 1.5x slower at B = 32), so only the batch command asks for them.
         if next((a for a in argv if not a.startswith("-")), None) == "batch":
