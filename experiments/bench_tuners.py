@@ -288,6 +288,11 @@ def main() -> None:
         type=float,
         help="largest |variable| the knots reach (default: the system's)",
     )
+    ap.add_argument(
+        "--hybrid-split",
+        type=float,
+        help="fraction of the hybrid's budget spent in its CMA-ES phase (default: the tuner's)",
+    )
     ap.add_argument("--json")
     ap.add_argument("--plot")
     args = ap.parse_args()
@@ -297,6 +302,12 @@ def main() -> None:
 
     configure_host_devices()  # as bsmc tune does
     configure_cpu_loops()
+    if args.hybrid_split is not None:
+        import tuning.tuner
+
+        if not 0.0 < args.hybrid_split < 1.0:
+            ap.error("--hybrid-split must be in (0, 1)")
+        tuning.tuner.HYBRID_CMAES_FRACTION = args.hybrid_split
     print(
         f"machine: {platform.node()} ({platform.machine()}, {os.cpu_count()} cores), JAX "
         f"{jax.__version__}, {len(jax.devices())} {jax.devices()[0].platform} devices; "

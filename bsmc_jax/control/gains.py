@@ -108,7 +108,14 @@ class ScheduledGains:
         w = hat_weights(jnp.abs(value), jnp.asarray(self.knots, eta.dtype))
         # Offsets from the first knot's gains: a schedule whose rows are all equal gives
         # exactly those gains (Σ w = 1 holds only to rounding).
-        return Gains(eta=eta[0] + w @ (eta - eta[0]), gamma=gamma[0] + w @ (gamma - gamma[0]))
+        # A product and a sum, not a matrix product: a dot inside a loop keeps XLA's CPU
+        # backend from compiling the loop as one function (the tuning step at 16 knots ran
+        # 1.6x slower with it; bsmc_jax.cli.common.configure_cpu_loops).
+        w = w[:, None]
+        return Gains(
+            eta=eta[0] + jnp.sum(w * (eta - eta[0]), axis=0),
+            gamma=gamma[0] + jnp.sum(w * (gamma - gamma[0]), axis=0),
+        )
 
 
 def hat_weights(v: Array, knots: Array) -> Array:
