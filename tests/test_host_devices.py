@@ -180,3 +180,22 @@ def test_tuner_sharded_over_two_devices_equals_one():
                          timeout=600)  # fmt: skip
     assert out.returncode == 0, out.stderr[-3000:]
     assert out.stdout.strip().endswith("ok")
+
+
+@pytest.mark.slow
+def test_the_tuning_steps_loops_compile_as_one_function():
+    # A matrix product inside the loop (as the schedule's interpolation once was) keeps XLA
+    # from compiling the loop as one function and made the 16-knot step 1.6x slower.
+    if f"{LOOP_OPTION}={LOOP_BYTES}" not in os.environ.get("XLA_FLAGS", ""):
+        pytest.skip("$XLA_FLAGS gives its own backend options")
+    import jax.numpy as jnp
+
+    from tuning.tuner import TuneConfig, Tuner
+
+    for knots in (1, 16):
+        cfg = TuneConfig(knots=knots, n_train=4, n_val=4, T=0.1, dt=0.01)
+        tuner = Tuner(cfg)
+        lr = tuner.place(jnp.asarray(cfg.lr, jnp.float64))
+        args = (tuner.init_state(), tuner.train, lr)
+        text = tuner._jitted["step"].lower(*args).compile().as_text()
+        assert text.count("xla_cpu_small_call") >= 1, knots
