@@ -120,6 +120,7 @@ def run_case(system: str, seed: int, knots: int, args) -> dict:
         steps=10**9,
         smooth=args.smooth if knots > 1 else 0.0,
         schedule_variable=args.schedule_variable,
+        **({} if args.hybrid_split is None else {"hybrid_split": args.hybrid_split}),
         schedule_span=args.schedule_span,
     )
     if args.aggregate != "mean":
@@ -302,12 +303,6 @@ def main() -> None:
 
     configure_host_devices()  # as bsmc tune does
     configure_cpu_loops()
-    if args.hybrid_split is not None:
-        import tuning.tuner
-
-        if not 0.0 < args.hybrid_split < 1.0:
-            ap.error("--hybrid-split must be in (0, 1)")
-        tuning.tuner.HYBRID_CMAES_FRACTION = args.hybrid_split
     print(
         f"machine: {platform.node()} ({platform.machine()}, {os.cpu_count()} cores), JAX "
         f"{jax.__version__}, {len(jax.devices())} {jax.devices()[0].platform} devices; "

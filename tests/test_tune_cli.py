@@ -147,6 +147,9 @@ def test_tune_writes_a_gains_file_whose_metrics_bsmc_batch_reproduces(which, req
         (["--budget", "5", "--checkpoint", "ck"], "--checkpoint works with --method gradient"),
         (["--revert", "-1"], "--revert: must be >= 0, got -1"),
         (["--method", "cmaes", "--revert", "2"], "--revert works with the gradient, lbfgs and"),
+        (["--hybrid-split", "1"], "the hybrid's CMA-ES share must be in (0, 1), got 1.0"),
+        (["--hybrid-split", "0"], "the hybrid's CMA-ES share must be in (0, 1), got 0.0"),
+        (["--hybrid-split", "nan"], "--hybrid-split"),
     ],
 )
 def test_bad_input_is_one_line_and_status_2(args, message, tmp_path, capsys, monkeypatch):

@@ -168,8 +168,6 @@ def test_revert_goes_back_to_the_best_gains_and_a_resumed_run_repeats_it(tmp_pat
 @pytest.mark.slow
 def test_the_hybrid_reverts_in_its_gradient_phase_only(monkeypatch):
     pytest.importorskip("cmaes", reason="the hybrid method needs the cmaes extra")
-    from tuning.tuner import HYBRID_CMAES_FRACTION
-
     cfg = dataclasses.replace(
         TINY, method="hybrid", lr=3.0, steps=9, val_every=1, revert=1, restarts=1
     )
@@ -184,7 +182,7 @@ def test_the_hybrid_reverts_in_its_gradient_phase_only(monkeypatch):
     res = tune(cfg, on_step=lambda k, J, v: unit.__setitem__(0, k + 1))
     assert res.steps_done == 9
     assert seen, "no validation without a new best in the gradient phase: raise the rate"
-    assert all(k > HYBRID_CMAES_FRACTION * cfg.steps for k, _ in seen)  # not in CMA-ES's
+    assert all(k > cfg.hybrid_split * cfg.steps for k, _ in seen)  # not in CMA-ES's
     assert [scale for _, scale in seen] == [0.5 ** (j + 1) for j in range(len(seen))]
 
 

@@ -144,9 +144,18 @@ def add_parser(sub, S) -> None:
         choices=METHODS,
         default=None,
         help="gradient (an optax optimizer, --optimizer), lbfgs, cmaes (CMA-ES) or hybrid "
-        "(CMA-ES on constant gains for a third of the run, then gradient on the schedule); "
+        "(CMA-ES on constant gains for --hybrid-split of the run, then gradient on the "
+        "schedule); "
         f"cmaes and hybrid need the cmaes package (default {CLI_METHOD}; "
         f"{CLI_FALLBACK_METHOD} with --checkpoint, --restarts or without the cmaes package)",
+    )
+    o.add_argument(
+        "--hybrid-split",
+        type=cli.finite("--hybrid-split"),
+        default=d.hybrid_split,
+        metavar="F",
+        help=f"share of a hybrid run spent on CMA-ES over constant gains, in (0, 1) "
+        f"({d.hybrid_split:.3g})",
     )
     o.add_argument(
         "--knots",
@@ -609,6 +618,7 @@ def check(args: argparse.Namespace, S) -> _Prepared:
             val_every=args.val_every,
             patience=args.patience,
             revert=args.revert,
+            hybrid_split=args.hybrid_split,
             u_max=u_max,
             bounds_state=tuple(cli.bounds_of(args, S).items()),
         )

@@ -187,6 +187,7 @@ class TuneConfig:
     warm_T: float | None = None  # short horizon of a warm start; None: none
     warm_fraction: float = 0.5  # share of the run on the short horizon (at most 0.7)
     smooth: float = _D.smooth  # weight of the schedule's roughness in the gradient methods' cost
+    hybrid_split: float = _D.hybrid_split  # share of a hybrid run on CMA-ES over constant gains
 
     @classmethod
     def for_system(cls, system: str, **kwargs) -> TuneConfig:
@@ -259,6 +260,10 @@ class TuneConfig:
                 raise TuneError(f"warm start: {e}") from None
         if not isinstance(self.patience, int) or self.patience < 0:
             raise TuneError(f"patience must be an integer >= 0, got {self.patience!r}")
+        if not (isinstance(self.hybrid_split, (int, float)) and 0 < self.hybrid_split < 1):
+            raise TuneError(
+                f"the hybrid's CMA-ES share must be in (0, 1), got {self.hybrid_split!r}"
+            )
         if not isinstance(self.revert, int) or self.revert < 0:
             raise TuneError(f"revert must be an integer >= 0, got {self.revert!r}")
         if self.revert and self.method == "cmaes":

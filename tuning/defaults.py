@@ -49,4 +49,5 @@ TUNE = types.SimpleNamespace(
     method="gradient",
     knots=1,
     smooth=0.0,
+    hybrid_split=1.0 / 3.0,
 )

@@ -56,10 +56,6 @@ from .config import TuneError as TuneError
 from .defaults import SCHEDULES as SCHEDULES
 from .objective import ScenarioCost, aggregate, scenario_cost
 
-#: Fraction of a hybrid run spent on CMA-ES over the constant gains.
-HYBRID_CMAES_FRACTION = 1.0 / 3.0
-
-
 def to_gains(z: jax.Array, bounds: Bounds) -> jax.Array:
     """Unconstrained ``z`` (8,) → gains ``(η, γ)`` (8,) strictly inside the bounds."""
     lo, hi = np.asarray(bounds.low), np.asarray(bounds.high)
@@ -523,7 +519,7 @@ class CMAESMethod:
 
 
 class HybridMethod:
-    """CMA-ES on constant gains for the first :data:`HYBRID_CMAES_FRACTION` of the run, then
+    """CMA-ES on constant gains for the first ``cfg.hybrid_split`` of the run, then
     the gradient method on the ``K``-knot schedule, started from CMA-ES's mean at every knot."""
 
     def __init__(self, tuner: Tuner):
@@ -536,13 +532,14 @@ class HybridMethod:
         GradientMethod(tuner).prepare(tuner)
 
     def advance(self, tuner: Tuner, progress: float) -> tuple[float, bool]:
-        if progress < HYBRID_CMAES_FRACTION:
+        split = tuner.cfg.hybrid_split
+        if progress < split:
             return self.cmaes.advance(tuner, progress)
         if self.grad is None:
             z = np.broadcast_to(self.cmaes.candidates()[0], (tuner.cfg.knots, 8))
             theta = np.asarray(to_gains(jnp.asarray(z), tuner.cfg.bounds))
             self.grad = GradientMethod(tuner, state=tuner.init_state(theta))
-        p = (progress - HYBRID_CMAES_FRACTION) / (1.0 - HYBRID_CMAES_FRACTION)
+        p = (progress - split) / (1.0 - split)
         return self.grad.advance(tuner, p)
 
     def candidates(self):
