@@ -56,6 +56,7 @@ from .config import TuneError as TuneError
 from .defaults import SCHEDULES as SCHEDULES
 from .objective import ScenarioCost, aggregate, scenario_cost
 
+
 def to_gains(z: jax.Array, bounds: Bounds) -> jax.Array:
     """Unconstrained ``z`` (8,) → gains ``(η, γ)`` (8,) strictly inside the bounds."""
     lo, hi = np.asarray(bounds.low), np.asarray(bounds.high)
