@@ -85,8 +85,11 @@ def test_bad_device_count_is_one_line_status_2(monkeypatch, capsys):
 LOOP_OPTION = "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold"
 
 
-def test_loop_option_is_added_unless_backend_options_are_given(monkeypatch):
+def test_loop_option_is_opt_in_and_added_unless_backend_options_are_given(monkeypatch):
     monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_foo")
+    monkeypatch.delenv("BSMC_CPU_LOOPS", raising=False)
+    assert not configure_cpu_loops() and os.environ["XLA_FLAGS"] == "--xla_cpu_foo"
+    monkeypatch.setenv("BSMC_CPU_LOOPS", "1")
     assert configure_cpu_loops()
     assert os.environ["XLA_FLAGS"] == f"--xla_cpu_foo {LOOP_OPTION}={LOOP_BYTES}"
     assert not configure_cpu_loops()
@@ -97,17 +100,12 @@ def test_loop_option_is_added_unless_backend_options_are_given(monkeypatch):
 
 @pytest.mark.slow
 def test_the_loop_compiled_as_one_function_gives_the_same_batch(tmp_path):
-    # XLA's default limit (1 024 bytes per iteration) against the CLI's: the same metrics, and
-    # the option does act (the CLI's program holds the loop as one small call).
-    csv_d, s_d = _batch(tmp_path, "default", 1, flags=f"{LOOP_OPTION}=1024")
-    csv_c, s_c = _batch(tmp_path, "cli", 1)
+    # XLA's default against $BSMC_CPU_LOOPS=1: the same metrics, and the option does act
+    # (the program holds the loop as one small call).
+    csv_d, s_d = _batch(tmp_path, "default", 1)
+    csv_c, s_c = _batch(tmp_path, "cli", 1, loops=True)
     assert csv_d == csv_c
-    for key, st in s_d["metrics"].items():
-        for k, v in st.items():
-            if v is None:
-                assert s_c["metrics"][key][k] is None
-            else:
-                assert s_c["metrics"][key][k] == pytest.approx(v, rel=1e-12, abs=1e-15), key
+    _assert_same_metrics(s_c, s_d)
     code = textwrap.dedent(
         """
         import jax, jax.numpy as jnp
@@ -117,18 +115,27 @@ def test_the_loop_compiled_as_one_function_gives_the_same_batch(tmp_path):
         print("xla_cpu_small_call" in f.lower(jnp.ones(1000)).compile().as_text())
         """
     )
-    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"} | {"BSMC_CPU_LOOPS": "1"}
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
                          timeout=300)  # fmt: skip
     assert res.returncode == 0, res.stderr[-3000:]
     assert res.stdout.strip() == "True"
 
 
-def _batch(tmp_path, name, devices, flags=None):
-    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+def _assert_same_metrics(got: dict, want: dict) -> None:
+    for key, st in want["metrics"].items():
+        for k, v in st.items():
+            if v is None:
+                assert got["metrics"][key][k] is None
+            else:
+                assert got["metrics"][key][k] == pytest.approx(v, rel=1e-12, abs=1e-15), key
+
+
+def _batch(tmp_path, name, devices, loops=False):
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "BSMC_CPU_LOOPS")}
     env |= {"BSMC_HOST_DEVICES": str(devices), "BSMC_CACHE_DIR": "off"}
-    if flags is not None:
-        env["XLA_FLAGS"] = flags
+    if loops:
+        env["BSMC_CPU_LOOPS"] = "1"
     out, summary = tmp_path / f"{name}.csv", tmp_path / f"{name}.json"
     res = subprocess.run(
         [sys.executable, "-m", "bsmc_jax", "batch", "--n", "7", "--T", "1", "--dt", "0.01",
@@ -146,12 +153,7 @@ def test_cli_batch_on_two_host_devices_equals_one(tmp_path):
     assert len(s2["settings"]["devices"]) == 2 and len(s1["settings"]["devices"]) == 1
     assert csv2 == csv1  # written to 10 significant digits
     # The two programs are compiled for other per-device shapes, so the last bits may differ.
-    for key, st in s1["metrics"].items():
-        for k, v in st.items():
-            if v is None:
-                assert s2["metrics"][key][k] is None
-            else:
-                assert s2["metrics"][key][k] == pytest.approx(v, rel=1e-12, abs=1e-15), key
+    _assert_same_metrics(s2, s1)
 
 
 @pytest.mark.slow
@@ -186,16 +188,25 @@ def test_tuner_sharded_over_two_devices_equals_one():
 def test_the_tuning_steps_loops_compile_as_one_function():
     # A matrix product inside the loop (as the schedule's interpolation once was) keeps XLA
     # from compiling the loop as one function and made the 16-knot step 1.6x slower.
-    if f"{LOOP_OPTION}={LOOP_BYTES}" not in os.environ.get("XLA_FLAGS", ""):
-        pytest.skip("$XLA_FLAGS gives its own backend options")
-    import jax.numpy as jnp
-
-    from tuning.tuner import TuneConfig, Tuner
-
-    for knots in (1, 16):
-        cfg = TuneConfig(knots=knots, n_train=4, n_val=4, T=0.1, dt=0.01)
-        tuner = Tuner(cfg)
-        lr = tuner.place(jnp.asarray(cfg.lr, jnp.float64))
-        args = (tuner.init_state(), tuner.train, lr)
-        text = tuner._jitted["step"].lower(*args).compile().as_text()
-        assert text.count("xla_cpu_small_call") >= 1, knots
+    code = textwrap.dedent(
+        """
+        from bsmc_jax.cli.common import configure_cpu_loops
+        assert configure_cpu_loops()
+        import jax, jax.numpy as jnp
+        jax.config.update("jax_enable_x64", True)
+        from tuning.tuner import TuneConfig, Tuner
+        for knots in (1, 16):
+            cfg = TuneConfig(knots=knots, n_train=4, n_val=4, T=0.1, dt=0.01)
+            tuner = Tuner(cfg)
+            lr = tuner.place(jnp.asarray(cfg.lr, jnp.float64))
+            args = (tuner.init_state(), tuner.train, lr)
+            text = tuner._jitted["step"].lower(*args).compile().as_text()
+            print(knots, text.count("xla_cpu_small_call"))
+        """
+    )
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"} | {"BSMC_CPU_LOOPS": "1"}
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
+                         timeout=300)  # fmt: skip
+    assert res.returncode == 0, res.stderr[-3000:]
+    counts = dict(line.split() for line in res.stdout.strip().splitlines())
+    assert set(counts) == {"1", "16"} and all(int(c) >= 1 for c in counts.values()), counts

@@ -288,8 +288,13 @@ def configure_cpu_vector_width(cpuinfo: str = "/proc/cpuinfo") -> int | None:
     return 512
 
 
+#: Set to ``1`` to have :func:`configure_cpu_loops` act (off by default).
+CPU_LOOPS_ENV = "BSMC_CPU_LOOPS"
+
+
 def configure_cpu_loops() -> bool:
-    """Let XLA's CPU backend compile each simulation loop as one function, before JAX starts.
+    """With ``$BSMC_CPU_LOOPS=1``, let XLA's CPU backend compile each simulation loop as one
+    function, before JAX starts.
 
     By default XLA:CPU runs a loop whose iteration moves more than about a kilobyte as one
     kernel call per fused operation and step, each dispatched by its runtime; a step of the
@@ -300,7 +305,14 @@ def configure_cpu_loops() -> bool:
     already given in ``$XLA_FLAGS``'s ``--xla_backend_extra_options`` are left alone
     (``--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=1024`` restores
     XLA's default). Returns whether the option was set.
+
+    Off by default: in one of two runs of the test suite with it on,
+    ``tests/test_gradients.py`` (a gradient against central differences) failed with
+    forward costs far off in some evaluations, and passed alone and in the next run; the
+    cause was not found, so the option stays an explicit choice.
     """
+    if os.environ.get(CPU_LOOPS_ENV) != "1":
+        return False
     flags = os.environ.get("XLA_FLAGS", "")
     if _BACKEND_OPTIONS_FLAG in flags:
         return False
