@@ -43,6 +43,8 @@ jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
+from tuning.defaults import TUNE  # noqa: E402
+
 METHODS = ("gradient", "cmaes", "hybrid", "random")
 
 
@@ -120,8 +122,8 @@ def run_case(system: str, seed: int, knots: int, args) -> dict:
         steps=10**9,
         smooth=args.smooth if knots > 1 else 0.0,
         schedule_variable=args.schedule_variable,
-        **({} if args.hybrid_split is None else {"hybrid_split": args.hybrid_split}),
         schedule_span=args.schedule_span,
+        hybrid_split=args.hybrid_split,
     )
     if args.aggregate != "mean":
         alpha = float(args.aggregate.split(":")[1])
@@ -292,7 +294,8 @@ def main() -> None:
     ap.add_argument(
         "--hybrid-split",
         type=float,
-        help="fraction of the hybrid's budget spent in its CMA-ES phase (default: the tuner's)",
+        default=TUNE.hybrid_split,
+        help="fraction of the hybrid's budget spent in its CMA-ES phase (bsmc tune's default)",
     )
     ap.add_argument("--json")
     ap.add_argument("--plot")
