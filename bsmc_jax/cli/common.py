@@ -300,11 +300,9 @@ def configure_cpu_loops() -> bool:
     kernel call per fused operation and step, each dispatched by its runtime; a step of the
     closed loop is 50–230 of them, and at the tuner's batches (32–256 scenarios) dispatch
     costs about as much as the arithmetic. Raising the option's byte limit to
-    :data:`LOOP_BYTES` makes the loop one compiled function, with the same results
-    (measured speed-ups in ``docs/performance.md``). Options
-    already given in ``$XLA_FLAGS``'s ``--xla_backend_extra_options`` are left alone
-    (``--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=1024`` restores
-    XLA's default). Returns whether the option was set.
+    :data:`LOOP_BYTES` makes the loop one compiled function (measured speed-ups in
+    ``docs/performance.md``). Options already given in ``$XLA_FLAGS``'s
+    ``--xla_backend_extra_options`` are left alone. Returns whether the option was set.
 
     Off by default: in one of two runs of the test suite with it on,
     ``tests/test_gradients.py`` (a gradient against central differences) failed with
