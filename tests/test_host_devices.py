@@ -98,30 +98,6 @@ def test_loop_option_is_opt_in_and_added_unless_backend_options_are_given(monkey
     assert not configure_cpu_loops() and os.environ["XLA_FLAGS"] == f"{LOOP_OPTION}=1024"
 
 
-@pytest.mark.slow
-def test_the_loop_compiled_as_one_function_gives_the_same_batch(tmp_path):
-    # XLA's default against $BSMC_CPU_LOOPS=1: the same metrics, and the option does act
-    # (the program holds the loop as one small call).
-    csv_d, s_d = _batch(tmp_path, "default", 1)
-    csv_c, s_c = _batch(tmp_path, "cli", 1, loops=True)
-    assert csv_d == csv_c
-    _assert_same_metrics(s_c, s_d)
-    code = textwrap.dedent(
-        """
-        import jax, jax.numpy as jnp
-        from bsmc_jax.cli.common import configure_cpu_loops
-        configure_cpu_loops()
-        f = jax.jit(lambda x: jax.lax.fori_loop(0, 5, lambda i, y: jnp.sin(y) * y + 1.0, x))
-        print("xla_cpu_small_call" in f.lower(jnp.ones(1000)).compile().as_text())
-        """
-    )
-    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"} | {"BSMC_CPU_LOOPS": "1"}
-    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
-                         timeout=300)  # fmt: skip
-    assert res.returncode == 0, res.stderr[-3000:]
-    assert res.stdout.strip() == "True"
-
-
 def _assert_same_metrics(got: dict, want: dict) -> None:
     for key, st in want["metrics"].items():
         for k, v in st.items():
@@ -147,13 +123,32 @@ def _batch(tmp_path, name, devices, loops=False):
 
 
 @pytest.mark.slow
-def test_cli_batch_on_two_host_devices_equals_one(tmp_path):
+def test_cli_batch_on_two_host_devices_or_with_each_loop_one_function_equals_one(tmp_path):
     csv2, s2 = _batch(tmp_path, "two", 2)
     csv1, s1 = _batch(tmp_path, "one", 1)
     assert len(s2["settings"]["devices"]) == 2 and len(s1["settings"]["devices"]) == 1
     assert csv2 == csv1  # written to 10 significant digits
     # The two programs are compiled for other per-device shapes, so the last bits may differ.
     _assert_same_metrics(s2, s1)
+    # $BSMC_CPU_LOOPS=1 (each loop compiled as one function): the same metrics, and the
+    # option does act (the program holds the loop as one small call).
+    csv_c, s_c = _batch(tmp_path, "loops", 1, loops=True)
+    assert csv_c == csv1
+    _assert_same_metrics(s_c, s1)
+    code = textwrap.dedent(
+        """
+        import jax, jax.numpy as jnp
+        from bsmc_jax.cli.common import configure_cpu_loops
+        configure_cpu_loops()
+        f = jax.jit(lambda x: jax.lax.fori_loop(0, 5, lambda i, y: jnp.sin(y) * y + 1.0, x))
+        print("xla_cpu_small_call" in f.lower(jnp.ones(1000)).compile().as_text())
+        """
+    )
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"} | {"BSMC_CPU_LOOPS": "1"}
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
+                         timeout=300)  # fmt: skip
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert res.stdout.strip() == "True"
 
 
 @pytest.mark.slow
@@ -195,18 +190,15 @@ def test_the_tuning_steps_loops_compile_as_one_function():
         import jax, jax.numpy as jnp
         jax.config.update("jax_enable_x64", True)
         from tuning.tuner import TuneConfig, Tuner
-        for knots in (1, 16):
-            cfg = TuneConfig(knots=knots, n_train=4, n_val=4, T=0.1, dt=0.01)
-            tuner = Tuner(cfg)
-            lr = tuner.place(jnp.asarray(cfg.lr, jnp.float64))
-            args = (tuner.init_state(), tuner.train, lr)
-            text = tuner._jitted["step"].lower(*args).compile().as_text()
-            print(knots, text.count("xla_cpu_small_call"))
+        cfg = TuneConfig(knots=16, n_train=4, n_val=4, T=0.1, dt=0.01)
+        tuner = Tuner(cfg)
+        lr = tuner.place(jnp.asarray(cfg.lr, jnp.float64))
+        args = (tuner.init_state(), tuner.train, lr)
+        print(tuner._jitted["step"].lower(*args).compile().as_text().count("xla_cpu_small_call"))
         """
     )
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"} | {"BSMC_CPU_LOOPS": "1"}
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
                          timeout=300)  # fmt: skip
     assert res.returncode == 0, res.stderr[-3000:]
-    counts = dict(line.split() for line in res.stdout.strip().splitlines())
-    assert set(counts) == {"1", "16"} and all(int(c) >= 1 for c in counts.values()), counts
+    assert int(res.stdout.strip()) >= 1, res.stdout  # constant gains have no interpolation

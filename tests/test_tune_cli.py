@@ -81,6 +81,12 @@ def test_tune_writes_a_gains_file_whose_metrics_bsmc_batch_reproduces(which, req
     else:  # the default method, and why it is the default
         assert "method: hybrid" in res.stdout and "the default" in res.stdout
     assert "validation batch" in res.stdout and "initial" in res.stdout
+    # Never worse than the start on validation: a run that did not beat it writes the start.
+    m = doc["metrics"]
+    assert m["validation"]["objective"] <= m["initial"]["validation"]["objective"]
+    if prov["kept_initial_gains"]:
+        assert "wrote the initial gains" in res.stdout
+        assert prov["initial_gains"]["eta"] == doc["gains"]["eta"]
     assert (d / "curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     # Re-simulate the written gains on the recorded validation scenarios with bsmc batch.
     (d / "ranges.json").write_text(json.dumps(sc["ranges"]))

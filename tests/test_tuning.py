@@ -65,6 +65,10 @@ def test_reparameterisation_round_trip_and_bounds():
     )
     g = np.asarray(to_gains(jnp.array([-40.0, 40.0] * 4), b))
     assert np.all(g >= np.array(b.low)) and np.all(g <= np.array(b.high))
+    # The gains keep the parameters' precision (float64 bounds must not promote float32).
+    z32 = jnp.asarray(from_gains(theta, b), jnp.float32)
+    assert to_gains(z32, b).dtype == jnp.float32
+    np.testing.assert_allclose(np.asarray(to_gains(z32, b)), theta, rtol=1e-5)
 
 
 def _loss_and_grads(cfg):

@@ -652,7 +652,7 @@ def run(args: argparse.Namespace, S) -> int:
     from bsmc_jax import GainsFile, save_gains_file
 
     from .defaults import CLI_METHOD
-    from .tuner import Tuner, from_gains, tune
+    from .tuner import Tuner, from_gains, gains_to_numpy, tune
     from .tuner import controller as make_controller
 
     dtype = jnp.dtype(args.dtype)
@@ -760,11 +760,21 @@ def run(args: argparse.Namespace, S) -> int:
 
     theta = _rows(result.gains)
     J_train, J_val = costs(theta)
+    # Never hand back gains that score worse on validation than the ones the run started from
+    # (a short run, or a first CMA-ES generation, can end above its start).
+    kept_initial = math.isfinite(J0_val) and not J_val <= J0_val
+    if kept_initial:
+        theta, J_train, J_val = theta0, J0_train, J0_val
+        result = result._replace(gains=gains_to_numpy(theta0, cfg))
     tuned = controller(theta)
-    final = {
-        "train": _hard_metrics(tuned, tuner.train, cfg, J_train),
-        "validation": _hard_metrics(tuned, tuner.val, cfg, J_val),
-    }
+    final = (
+        initial
+        if kept_initial
+        else {
+            "train": _hard_metrics(tuned, tuner.train, cfg, J_train),
+            "validation": _hard_metrics(tuned, tuner.val, cfg, J_val),
+        }
+    )
     hist = result.history
     target = result.best_val_cost
     within = next(
@@ -799,6 +809,7 @@ def run(args: argparse.Namespace, S) -> int:
             "seed": cfg.seed,
             "steps": result.steps_done,
             "best_step": result.best_step,
+            "kept_initial_gains": kept_initial,
             "steps_to_within_5_percent": within,
             "stopped": result.stopped,
             "wall_time_s": elapsed,
@@ -842,6 +853,11 @@ def run(args: argparse.Namespace, S) -> int:
         for k, e, gm in zip(g.knots, g.eta, g.gamma, strict=True):
             print(f"  {k:7.4g}: {np.round(e, 3).tolist()}, {np.round(gm, 4).tolist()}")
     drop = 100 * (J0_val - J_val) / J0_val if J0_val else math.nan
+    if kept_initial:
+        print(
+            f"the tuned gains scored {result.best_val_cost:.4g} on validation, not below the "
+            f"initial {J0_val:.4g}: wrote the initial gains"
+        )
     print(
         f"validation objective {J0_val:.4g} -> {J_val:.4g} ({drop:.1f} % lower); best at step "
         f"{result.best_step} of {result.steps_done}; within 5 % of it from step "

@@ -64,6 +64,7 @@ def to_gains(z: jax.Array, bounds: Bounds) -> jax.Array:
     s = jax.nn.sigmoid(z)
     log_lo = np.log(np.where(logbox, lo, 1.0))
     log_hi = np.log(np.where(logbox, hi, 1.0))
+    lo, hi, log_lo, log_hi = (jnp.asarray(a, s.dtype) for a in (lo, hi, log_lo, log_hi))
     return jnp.where(logbox, jnp.exp(log_lo + (log_hi - log_lo) * s), lo + (hi - lo) * s)
 
 
