@@ -766,15 +766,14 @@ def run(args: argparse.Namespace, S) -> int:
     if kept_initial:
         theta, J_train, J_val = theta0, J0_train, J0_val
         result = result._replace(gains=gains_to_numpy(theta0, cfg))
-    tuned = controller(theta)
-    final = (
-        initial
-        if kept_initial
-        else {
+    if kept_initial:
+        final = initial
+    else:
+        tuned = controller(theta)
+        final = {
             "train": _hard_metrics(tuned, tuner.train, cfg, J_train),
             "validation": _hard_metrics(tuned, tuner.val, cfg, J_val),
         }
-    )
     hist = result.history
     target = result.best_val_cost
     within = next(
