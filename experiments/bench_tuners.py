@@ -7,6 +7,8 @@ scheduled on the system's unactuated coordinate), the methods of ``bsmc tune`` �
 * ``cmaes`` (CMA-ES from the ``cmaes`` package, population ``4 + ⌊3 ln d⌋``, σ₀ = 0.5 in z),
 * ``hybrid`` (CMA-ES on constant gains for a third of the budget, then gradient on the
   schedule),
+* ``hybrid-coarse`` (the same with CMA-ES on a ``--coarse-knots`` schedule, refined to the
+  ``K`` knots for the gradient; not run at ``K = 1``),
 
 and random search (uniform in the reparameterised box, the same population per unit as
 CMA-ES) run on the same objective, training batch and validation batch, starting from the
@@ -45,7 +47,7 @@ import numpy as np  # noqa: E402
 
 from tuning.defaults import TUNE  # noqa: E402
 
-METHODS = ("gradient", "cmaes", "hybrid", "random")
+METHODS = ("gradient", "cmaes", "hybrid", "hybrid-coarse", "random")
 
 
 class RandomSearch:
@@ -124,6 +126,7 @@ def run_case(system: str, seed: int, knots: int, args) -> dict:
         schedule_variable=args.schedule_variable,
         schedule_span=args.schedule_span,
         hybrid_split=args.hybrid_split,
+        hybrid_knots=min(args.hybrid_knots, knots),
     )
     if args.aggregate != "mean":
         alpha = float(args.aggregate.split(":")[1])
@@ -157,11 +160,16 @@ def run_case(system: str, seed: int, knots: int, args) -> dict:
         ),
         "cmaes": CMAESMethod(tuner),
         "hybrid": HybridMethod(gtuner),
+        "hybrid-coarse": HybridMethod(gtuner, cmaes_knots=min(args.coarse_knots, knots)),
         "random": RandomSearch(tuner, pop, seed),
     }
-    methods = {k: v for k, v in methods.items() if k in args.methods}
+    methods = {
+        k: v
+        for k, v in methods.items()
+        if k in args.methods and not (k == "hybrid-coarse" and knots == 1)
+    }
     t0 = time.perf_counter()
-    own = {"gradient": rtuner, "hybrid": gtuner}
+    own = {"gradient": rtuner, "hybrid": gtuner, "hybrid-coarse": gtuner}
     own = {k: own.get(k, tuner) for k in methods}
     for k, m in methods.items():
         m.prepare(own[k])
@@ -186,7 +194,7 @@ def run_case(system: str, seed: int, knots: int, args) -> dict:
             stale[name] = 0
         else:
             stale[name] += 1
-        if args.revert and name in ("gradient", "hybrid") and stale[name] >= args.revert:
+        if args.revert and name != "cmaes" and name != "random" and stale[name] >= args.revert:
             m.restart_from(own[name], best[name][1])  # back to the best, half the rate
             stale[name] = 0
 
@@ -297,6 +305,18 @@ def main() -> None:
         default=TUNE.hybrid_split,
         help="fraction of the hybrid's budget spent in its CMA-ES phase (bsmc tune's default)",
     )
+    ap.add_argument(
+        "--hybrid-knots",
+        type=int,
+        default=1,
+        help="knots of the hybrid's CMA-ES phase (1: constant gains; at most each K)",
+    )
+    ap.add_argument(
+        "--coarse-knots",
+        type=int,
+        default=4,
+        help="knots of hybrid-coarse's CMA-ES phase (at most each K)",
+    )
     ap.add_argument("--json")
     ap.add_argument("--plot")
     args = ap.parse_args()
@@ -323,6 +343,7 @@ def main() -> None:
                 + "/".join(f"{v:.2f}" for v in r[m]["test_settling_p95"] if v is not None)
                 + " s)"
                 for m in args.methods
+                if m in r
             )
             print(
                 f"seed {seed} K {k:>2}: start {r['start_test_cost']:.4f}; {row}; "
@@ -339,13 +360,18 @@ def main() -> None:
 
 def summarize(results, args) -> None:
     print("\ntest cost (fresh batch), median over seeds:")
-    print(f"{'K':>3} " + "".join(f"{m:>12}" for m in args.methods))
+    print(f"{'K':>3} " + "".join(f"{m:>14}" for m in args.methods))
     for k in args.knots:
         rs = [r for r in results if r["knots"] == k]
         print(
             f"{k:>3} "
             + "".join(
-                f"{statistics.median(r[m]['test_cost'] for r in rs):>12.4f}" for m in args.methods
+                (
+                    f"{statistics.median(r[m]['test_cost'] for r in rs):>14.4f}"
+                    if all(m in r for r in rs)
+                    else f"{'–':>14}"
+                )
+                for m in args.methods
             )
         )
     for seed in args.seeds:
@@ -356,8 +382,10 @@ def summarize(results, args) -> None:
             g, c = rs[kmax]["gradient"]["test_cost"], rs[kmax]["cmaes"]["test_cost"]
             parts.append(f"K = {kmax} gradient vs CMA-ES {100 * (g - c) / c:+.1f} %")
         if 1 in rs and any(k > 1 for k in rs):
-            best_const = min(rs[1][m]["test_cost"] for m in args.methods)
-            best_sched = min(rs[k][m]["test_cost"] for k in rs if k > 1 for m in args.methods)
+            best_const = min(rs[1][m]["test_cost"] for m in args.methods if m in rs[1])
+            best_sched = min(
+                rs[k][m]["test_cost"] for k in rs if k > 1 for m in args.methods if m in rs[k]
+            )
             change = 100 * (best_sched - best_const) / best_const
             parts.append(f"best scheduled vs best constant {change:+.1f} %")
         if parts:
@@ -374,7 +402,7 @@ def plot(results, args) -> None:
     width = 0.8 / len(args.methods)
     for j, m in enumerate(args.methods):
         for i, k in enumerate(args.knots):
-            ys = [r[m]["test_cost"] for r in results if r["knots"] == k]
+            ys = [r[m]["test_cost"] for r in results if r["knots"] == k and m in r]
             ax.scatter([i + (j - len(args.methods) / 2 + 0.5) * width] * len(ys), ys, s=14,
                        color=f"C{j}", label=m if i == 0 else None)  # fmt: skip
     ax.set_xticks(range(len(args.knots)), [f"K = {k}" for k in args.knots])

@@ -25,7 +25,17 @@ from bsmc_jax import (
 )
 from bsmc_jax.cli import main
 from bsmc_jax.control.gains import hat_weights
-from tuning.tuner import CMAESMethod, TuneConfig, Tuner, from_gains, make_loss, tune
+from tuning.tuner import (
+    CMAESMethod,
+    TuneConfig,
+    TuneError,
+    Tuner,
+    from_gains,
+    make_loss,
+    refine,
+    to_gains,
+    tune,
+)
 
 SYSTEMS = ("cart-pole", "crane", "tora")
 
@@ -224,6 +234,48 @@ def test_cmaes_through_the_tuner_finds_a_known_optimum():
     for _ in range(300):
         m.advance(fake, 0.0)
     np.testing.assert_allclose(m.candidates()[0], z_star, atol=1e-3)
+
+
+def test_a_coarse_schedule_refined_to_the_tuners_knots_is_the_same_function():
+    """The hybrid's CMA-ES phase on 4 knots is evaluated (and handed to the gradient) as the
+    16-knot schedule ``refine`` makes: the same piecewise-linear gains at every |θ| as NumPy's
+    interpolation of the 4 knots (the fine knots include the coarse ones); a 1-knot row is
+    every knot alike, and the tuner's own knot count is left as it is."""
+    cfg = TuneConfig.for_system("cart-pole", knots=16)
+    rng = np.random.default_rng(11)
+    z = rng.uniform(-2, 2, (3, 4, 8))
+    fine = refine(z, cfg)
+    assert fine.shape == (3, 16, 8)
+    coarse_knots = np.linspace(0.0, cfg.knot_values[-1], 4)
+    at = rng.uniform(0, 1.2 * cfg.knot_values[-1], 50)
+    g_coarse = np.asarray(to_gains(jnp.asarray(z), cfg.bounds))
+    g_fine = np.asarray(to_gains(jnp.asarray(fine), cfg.bounds))
+    for p in range(3):
+        for j in range(8):
+            np.testing.assert_allclose(
+                np.interp(at, cfg.knot_values, g_fine[p, :, j]),
+                np.interp(at, coarse_knots, g_coarse[p, :, j]),
+                rtol=1e-12,
+            )
+    np.testing.assert_array_equal(refine(z[:, :1], cfg), np.broadcast_to(z[:, :1], (3, 16, 8)))
+    np.testing.assert_array_equal(refine(fine, cfg), fine)
+
+
+def test_the_hybrid_on_coarse_knots_hands_its_mean_to_the_gradient_refined():
+    pytest.importorskip("cmaes", reason="CMA-ES needs the cmaes extra")
+    from tuning.tuner import HybridMethod
+
+    cfg = dataclasses.replace(TINY, knots=3, method="hybrid", hybrid_knots=2)
+    fake = _Quadratic(cfg, np.zeros((3, 8)))
+    m = HybridMethod(fake)
+    assert m.cmaes.shape == (2, 8)
+    for _ in range(3):
+        m.advance(fake, 0.1)  # the CMA-ES phase: populations evaluated on 3 knots
+    mean = np.asarray(m.cmaes.es.mean).reshape(1, 2, 8)
+    np.testing.assert_allclose(m.candidates(), refine(mean, cfg), rtol=1e-12)
+    assert m.candidates().shape == (1, 3, 8)
+    with pytest.raises(TuneError, match="CMA-ES knots must be an integer from 1 to the 3"):
+        dataclasses.replace(cfg, hybrid_knots=4)
 
 
 @pytest.mark.slow

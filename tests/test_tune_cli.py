@@ -156,6 +156,8 @@ def test_tune_writes_a_gains_file_whose_metrics_bsmc_batch_reproduces(which, req
         (["--hybrid-split", "1"], "the hybrid's CMA-ES share must be in (0, 1), got 1.0"),
         (["--hybrid-split", "0"], "the hybrid's CMA-ES share must be in (0, 1), got 0.0"),
         (["--hybrid-split", "nan"], "--hybrid-split"),
+        (["--hybrid-knots", "0"], "--hybrid-knots: must be >= 1, got 0"),
+        (["--knots", "4", "--hybrid-knots", "5"], "CMA-ES knots must be an integer from 1 to"),
     ],
 )
 def test_bad_input_is_one_line_and_status_2(args, message, tmp_path, capsys, monkeypatch):

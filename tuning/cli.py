@@ -158,6 +158,14 @@ def add_parser(sub, S) -> None:
         f"({d.hybrid_split:.3g})",
     )
     o.add_argument(
+        "--hybrid-knots",
+        type=cli.positive_int("--hybrid-knots"),
+        default=1,
+        metavar="K0",
+        help="knots of the hybrid's CMA-ES phase, at most --knots (1: constant gains); its "
+        "schedule is refined to --knots for the gradient phase",
+    )
+    o.add_argument(
         "--knots",
         type=cli.positive_int("--knots"),
         default=CLI_KNOTS,
@@ -619,6 +627,7 @@ def check(args: argparse.Namespace, S) -> _Prepared:
             patience=args.patience,
             revert=args.revert,
             hybrid_split=args.hybrid_split,
+            hybrid_knots=args.hybrid_knots,
             u_max=u_max,
             bounds_state=tuple(cli.bounds_of(args, S).items()),
         )

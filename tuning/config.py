@@ -188,6 +188,7 @@ class TuneConfig:
     warm_fraction: float = 0.5  # share of the run on the short horizon (at most 0.7)
     smooth: float = _D.smooth  # weight of the schedule's roughness in the gradient methods' cost
     hybrid_split: float = _D.hybrid_split  # share of a hybrid run on CMA-ES over constant gains
+    hybrid_knots: int = 1  # knots of the hybrid's CMA-ES phase (1: constant gains)
 
     @classmethod
     def for_system(cls, system: str, **kwargs) -> TuneConfig:
@@ -263,6 +264,11 @@ class TuneConfig:
         if not (isinstance(self.hybrid_split, (int, float)) and 0 < self.hybrid_split < 1):
             raise TuneError(
                 f"the hybrid's CMA-ES share must be in (0, 1), got {self.hybrid_split!r}"
+            )
+        if not isinstance(self.hybrid_knots, int) or not 1 <= self.hybrid_knots <= self.knots:
+            raise TuneError(
+                f"the hybrid's CMA-ES knots must be an integer from 1 to the {self.knots} "
+                f"knots, got {self.hybrid_knots!r}"
             )
         if not isinstance(self.revert, int) or self.revert < 0:
             raise TuneError(f"revert must be an integer >= 0, got {self.revert!r}")

@@ -467,6 +467,24 @@ class GradientMethod:
         self.lr_scale *= lr_factor
 
 
+def refine(z: np.ndarray, cfg: TuneConfig) -> np.ndarray:
+    """A schedule ``z`` of ``k`` rows (``(..., k, 8)``, ``1 ≤ k ≤ K``, knots evenly spaced on
+    ``cfg``'s span) as ``cfg``'s ``K`` knots: the gains interpolated piecewise-linearly at
+    them. Where ``K − 1`` is a multiple of ``k − 1`` the fine knots include the coarse ones
+    and the law is the same function of the state (to rounding)."""
+    z = np.asarray(z, np.float64)
+    k = z.shape[-2]
+    if k == cfg.knots:
+        return z
+    if k == 1:
+        return np.broadcast_to(z, (*z.shape[:-2], cfg.knots, 8)).copy()
+    fine = cfg.knot_values
+    coarse = np.linspace(0.0, fine[-1], k)
+    W = np.stack([np.interp(fine, coarse, e) for e in np.eye(k)], axis=1)  # (K, k)
+    theta = np.asarray(to_gains(jnp.asarray(z), cfg.bounds), np.float64)
+    return from_gains(np.einsum("fk,...kj->...fj", W, theta), cfg.bounds)
+
+
 def cmaes_population(dim: int) -> int:
     """The default CMA-ES population, ``4 + ⌊3 ln d⌋``."""
     return 4 + int(3 * math.log(dim))
@@ -474,7 +492,9 @@ def cmaes_population(dim: int) -> int:
 
 class CMAESMethod:
     """CMA-ES over ``z`` (``cmaes.CMA``): one generation per unit, the population evaluated as
-    one batch through the vmapped objective."""
+    one batch through the vmapped objective. With ``knots`` fewer than the tuner's (but more
+    than one), it searches a coarser schedule, evaluated as its :func:`refine` at the
+    tuner's knots."""
 
     def __init__(self, tuner: Tuner, theta: np.ndarray | None = None, knots: int | None = None):
         try:
@@ -496,16 +516,23 @@ class CMAESMethod:
             population_size=cfg.popsize or cmaes_population(dim),
         )
         self.best = (math.inf, z0)
+        self.cfg = cfg
+
+    def evaluated(self, z: np.ndarray) -> np.ndarray:
+        """Rows ``z`` (``(n, *shape)``) as the tuner evaluates them: a coarser schedule than
+        the tuner's is refined to its knots; constant gains stay one row."""
+        z = np.asarray(z).reshape(-1, *self.shape)
+        return z if self.shape[0] == 1 else refine(z, self.cfg)
 
     def prepare(self, tuner: Tuner) -> None:
-        pop = np.zeros((self.es.population_size, *self.shape))
+        pop = self.evaluated(np.zeros((self.es.population_size, *self.shape)))
         tuner.compile("evaluate", tuner.place(jnp.asarray(pop, tuner.dtype)), tuner.train)
         tuner.compile("evaluate", tuner.place(jnp.asarray(pop[:1], tuner.dtype)), tuner.val)
 
     def advance(self, tuner: Tuner, progress: float) -> tuple[float, bool]:
         del progress
         xs = np.stack([self.es.ask() for _ in range(self.es.population_size)])
-        J, _ = tuner.evaluate(xs.reshape(-1, *self.shape), tuner.train)
+        J, _ = tuner.evaluate(self.evaluated(xs), tuner.train)
         J = np.asarray(J, np.float64)
         # A non-finite cost ranks last; CMA-ES itself needs finite values.
         ranked = np.where(np.isfinite(J), J, np.finfo(np.float64).max / 4)
@@ -517,16 +544,20 @@ class CMAESMethod:
 
     def candidates(self) -> np.ndarray:
         """The distribution's mean, as the one candidate to validate."""
-        return np.asarray(self.es.mean).reshape(1, *self.shape)
+        return self.evaluated(self.es.mean)
 
 
 class HybridMethod:
-    """CMA-ES on constant gains for the first ``cfg.hybrid_split`` of the run, then
-    the gradient method on the ``K``-knot schedule, started from CMA-ES's mean at every knot."""
+    """CMA-ES on constant gains (or a ``cfg.hybrid_knots``-knot schedule) for the first
+    ``cfg.hybrid_split`` of the run, then the gradient method on the ``K``-knot schedule,
+    started from CMA-ES's mean (at every knot, or refined to the ``K`` knots)."""
 
-    def __init__(self, tuner: Tuner):
+    def __init__(self, tuner: Tuner, cmaes_knots: int | None = None):
         self.tuner = tuner
-        self.cmaes = CMAESMethod(tuner, knots=1)
+        k = tuner.cfg.hybrid_knots if cmaes_knots is None else cmaes_knots
+        if not 1 <= k <= tuner.cfg.knots:
+            raise TuneError(f"the hybrid's CMA-ES knots must be 1 to {tuner.cfg.knots}, got {k}")
+        self.cmaes = CMAESMethod(tuner, knots=k)
         self.grad: GradientMethod | None = None
 
     def prepare(self, tuner: Tuner) -> None:
@@ -538,7 +569,7 @@ class HybridMethod:
         if progress < split:
             return self.cmaes.advance(tuner, progress)
         if self.grad is None:
-            z = np.broadcast_to(self.cmaes.candidates()[0], (tuner.cfg.knots, 8))
+            z = refine(self.cmaes.candidates()[0], tuner.cfg)
             theta = np.asarray(to_gains(jnp.asarray(z), tuner.cfg.bounds))
             self.grad = GradientMethod(tuner, state=tuner.init_state(theta))
         p = (progress - split) / (1.0 - split)
@@ -546,7 +577,7 @@ class HybridMethod:
 
     def candidates(self):
         if self.grad is None:
-            return np.broadcast_to(self.cmaes.candidates(), (1, self.tuner.cfg.knots, 8))
+            return refine(self.cmaes.candidates(), self.tuner.cfg)
         return self.grad.candidates()
 
     @property
