@@ -691,7 +691,9 @@ def run(args: argparse.Namespace, S) -> int:
         "gradient": f"gradient ({cfg.optimizer}, lr {cfg.lr:g} {cfg.schedule}, --grad {cfg.grad})",
         "lbfgs": "L-BFGS (optax, zoom line search)",
         "cmaes": "CMA-ES (cmaes)",
-        "hybrid": f"hybrid: CMA-ES on constant gains, then {cfg.optimizer} on the schedule",
+        "hybrid": "hybrid: CMA-ES on "
+        + ("constant gains" if cfg.hybrid_knots == 1 else f"a {cfg.hybrid_knots}-knot schedule")
+        + f", then {cfg.optimizer} on the schedule",
     }[cfg.method]
     if fallback:
         hint = ": pip install 'bsmc_jax[cmaes]'" if "cmaes" in fallback else ""

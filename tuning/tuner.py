@@ -12,8 +12,9 @@ linearly in the gains between knots). Methods, one unit of work at a time:
 * ``lbfgs``: ``optax.lbfgs`` with its zoom line search, one iteration per unit;
 * ``cmaes``: CMA-ES (the ``cmaes`` package, extra ``bsmc_jax[cmaes]``), one generation per
   unit, the population evaluated as one vmapped batch;
-* ``hybrid``: CMA-ES on constant gains for the first third of the run, then the gradient
-  method on the ``K``-knot schedule from CMA-ES's mean.
+* ``hybrid``: CMA-ES on constant gains (or a coarser schedule, ``hybrid_knots``) for the
+  first third of the run (``hybrid_split``), then the gradient method on the ``K``-knot
+  schedule from CMA-ES's mean.
 
 A run ends after ``steps`` units or, with ``budget``, when that many seconds of tuning have
 passed (compilation excluded and counted apart); learning-rate schedules run over the steps or
