@@ -236,6 +236,21 @@ def test_cmaes_through_the_tuner_finds_a_known_optimum():
     np.testing.assert_allclose(m.candidates()[0], z_star, atol=1e-3)
 
 
+def test_a_kept_cmaes_candidate_does_not_move_with_the_search():
+    """``cmaes`` updates its mean in place: a candidate kept as the best (as ``tune`` keeps
+    the best validated one) must be a copy, or the gains returned drift to the final mean."""
+    pytest.importorskip("cmaes", reason="CMA-ES needs the cmaes extra")
+    cfg = dataclasses.replace(TINY, knots=2, method="cmaes")
+    fake = _Quadratic(cfg, np.random.default_rng(6).uniform(-1.5, 1.5, (2, 8)))
+    m = CMAESMethod(fake)
+    kept = m.candidates()
+    before = kept.copy()
+    for _ in range(5):
+        m.advance(fake, 0.0)
+    np.testing.assert_array_equal(kept, before)
+    assert not np.array_equal(m.candidates(), before)
+
+
 def test_a_coarse_schedule_refined_to_the_tuners_knots_is_the_same_function():
     """The hybrid's CMA-ES phase on 4 knots is evaluated (and handed to the gradient) as the
     16-knot schedule ``refine`` makes: the same piecewise-linear gains at every |θ| as NumPy's

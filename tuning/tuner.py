@@ -544,8 +544,9 @@ class CMAESMethod:
         return float(np.min(ranked)), True
 
     def candidates(self) -> np.ndarray:
-        """The distribution's mean, as the one candidate to validate."""
-        return self.evaluated(self.es.mean)
+        """The distribution's mean, as the one candidate to validate (a copy: ``cmaes``
+        updates its mean in place, which would change a kept best)."""
+        return self.evaluated(np.array(self.es.mean))
 
 
 class HybridMethod:
@@ -662,7 +663,7 @@ def tune(
         hist.val_cost.append(v["cost"])
         hist.val_settling.append(means)
         if math.isfinite(v["cost"]) and v["cost"] < best["cost"]:
-            best.update(cost=v["cost"], z=np.asarray(z[k]), step=step, since=0)
+            best.update(cost=v["cost"], z=np.array(z[k]), step=step, since=0)
         else:
             best["since"] += 1
         return v
