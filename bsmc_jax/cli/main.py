@@ -133,6 +133,12 @@ def main(argv: list[str] | None = None) -> int:
         # starting up, compiling or simulating) left nothing behind.
         print("bsmc: interrupted before any result; nothing was written", file=sys.stderr)
         return 130
+    except ImportError:
+        # A Ctrl-C while an extension module (jaxlib's) initialises surfaces as this.
+        if not interrupted():
+            raise
+        print("bsmc: interrupted before any result; nothing was written", file=sys.stderr)
+        return 130
     except BrokenPipeError:
         # The reader of stdout went away (e.g. `| head`); nothing more to say.
         sys.stderr.close()
