@@ -4,6 +4,9 @@ one later — one line, status 130 — not as a traceback."""
 
 import sys
 
+#: What the ``bsmc`` command prints when a Ctrl-C stops it before it has written anything.
+EARLY_INTERRUPT = "bsmc: interrupted before any result; nothing was written"
+
 
 def main(argv: list[str] | None = None) -> int:
     """Run the ``bsmc`` command (:func:`bsmc_jax.cli.main.main`) on ``argv``."""
@@ -25,7 +28,7 @@ def main(argv: list[str] | None = None) -> int:
         # An extension module interrupted while it initialises raises ImportError instead.
         if not seen:
             raise
-        print("bsmc: interrupted before any result; nothing was written", file=sys.stderr)
+        print(EARLY_INTERRUPT, file=sys.stderr)
         return 130
     finally:
         if previous is not None:

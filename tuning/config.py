@@ -265,11 +265,7 @@ class TuneConfig:
             raise TuneError(
                 f"the hybrid's CMA-ES share must be in (0, 1), got {self.hybrid_split!r}"
             )
-        if not isinstance(self.hybrid_knots, int) or not 1 <= self.hybrid_knots <= self.knots:
-            raise TuneError(
-                f"the hybrid's CMA-ES knots must be an integer from 1 to the {self.knots} "
-                f"knots, got {self.hybrid_knots!r}"
-            )
+        self.check_coarse_knots(self.hybrid_knots)
         if not isinstance(self.revert, int) or self.revert < 0:
             raise TuneError(f"revert must be an integer >= 0, got {self.revert!r}")
         if self.revert and self.method == "cmaes":
@@ -299,6 +295,15 @@ class TuneConfig:
                 f"got shape {init.shape}"
             )
         self.bounds.check(init, "initial gain")
+
+    def check_coarse_knots(self, k: object) -> None:
+        """Raise :class:`TuneError` unless ``k`` knots can hold a coarse schedule of this
+        configuration (the hybrid's CMA-ES phase): an integer from 1 to ``knots``."""
+        if not isinstance(k, int) or not 1 <= k <= self.knots:
+            raise TuneError(
+                f"the hybrid's CMA-ES knots must be an integer from 1 to the {self.knots} "
+                f"knots, got {k!r}"
+            )
 
     @property
     def variable(self) -> str:

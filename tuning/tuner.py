@@ -557,8 +557,7 @@ class HybridMethod:
     def __init__(self, tuner: Tuner, cmaes_knots: int | None = None):
         self.tuner = tuner
         k = tuner.cfg.hybrid_knots if cmaes_knots is None else cmaes_knots
-        if not 1 <= k <= tuner.cfg.knots:
-            raise TuneError(f"the hybrid's CMA-ES knots must be 1 to {tuner.cfg.knots}, got {k}")
+        tuner.cfg.check_coarse_knots(k)  # the configuration's own is checked already
         self.cmaes = CMAESMethod(tuner, knots=k)
         self.grad: GradientMethod | None = None
 

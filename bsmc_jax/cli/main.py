@@ -13,6 +13,7 @@ import importlib.metadata
 import sys
 from typing import Any
 
+from .._entry import EARLY_INTERRUPT
 from . import batch, reproduce, simulate
 from .common import (
     EXIT_BAD_INPUT,
@@ -131,13 +132,13 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         # Outputs are written whole at the end, so an interrupt that reaches here (while
         # starting up, compiling or simulating) left nothing behind.
-        print("bsmc: interrupted before any result; nothing was written", file=sys.stderr)
+        print(EARLY_INTERRUPT, file=sys.stderr)
         return 130
     except ImportError:
         # A Ctrl-C while an extension module (jaxlib's) initialises surfaces as this.
         if not interrupted():
             raise
-        print("bsmc: interrupted before any result; nothing was written", file=sys.stderr)
+        print(EARLY_INTERRUPT, file=sys.stderr)
         return 130
     except BrokenPipeError:
         # The reader of stdout went away (e.g. `| head`); nothing more to say.
