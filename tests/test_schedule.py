@@ -291,6 +291,8 @@ def test_the_hybrid_on_coarse_knots_hands_its_mean_to_the_gradient_refined():
     assert m.candidates().shape == (1, 3, 8)
     with pytest.raises(TuneError, match="CMA-ES knots must be an integer from 1 to the 3"):
         dataclasses.replace(cfg, hybrid_knots=4)
+    with pytest.raises(TuneError, match="CMA-ES knots must be an integer from 1 to the 3"):
+        HybridMethod(fake, cmaes_knots=4)  # the benchmark's own coarse knots, checked alike
 
 
 @pytest.mark.slow
