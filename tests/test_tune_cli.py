@@ -157,6 +157,7 @@ def test_tune_writes_a_gains_file_whose_metrics_bsmc_batch_reproduces(which, req
         (["--hybrid-split", "0"], "the hybrid's CMA-ES share must be in (0, 1), got 0.0"),
         (["--hybrid-split", "nan"], "--hybrid-split"),
         (["--hybrid-knots", "0"], "--hybrid-knots: must be >= 1, got 0"),
+        (["--sigma0", "0"], "--sigma0 must be > 0, got 0"),
         (["--knots", "4", "--hybrid-knots", "5"], "CMA-ES knots must be an integer from 1 to"),
     ],
 )

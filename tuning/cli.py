@@ -58,8 +58,16 @@ def add_parser(sub, S) -> None:
         TUNE,
     )
 
+    own = S.tune_defaults  # this system's own defaults, by TuneConfig field
     d = types.SimpleNamespace(
-        **vars(TUNE),
+        **{
+            **vars(TUNE),
+            "resample": False,
+            "budget": None,
+            "sigma0": 0.5,
+            "hybrid_knots": 1,
+            **own,
+        },
         variant=S.default_variant,
         u_max=S.tune_u_max,
         bounds=types.SimpleNamespace(low=BOUNDS_LOW, high=BOUNDS_HIGH),
@@ -123,8 +131,11 @@ def add_parser(sub, S) -> None:
     )
     s.add_argument(
         "--resample",
-        action="store_true",
-        help="draw a new training minibatch every step (default: a fixed batch)",
+        action=argparse.BooleanOptionalAction,
+        default=d.resample,
+        help="draw a new training minibatch every step (default: "
+        + ("yes" if d.resample else "a fixed batch")
+        + ")",
     )
     s.add_argument("--seed", type=int, default=d.seed, help="seed (0): train seed, +1 validation")
     s.add_argument("--ranges", metavar="FILE", help="sampling ranges (JSON); default ranges else")
@@ -154,16 +165,16 @@ def add_parser(sub, S) -> None:
         type=cli.finite("--hybrid-split"),
         default=d.hybrid_split,
         metavar="F",
-        help=f"share of a hybrid run spent on CMA-ES over constant gains, in (0, 1) "
+        help=f"share of a hybrid run spent on CMA-ES (see --hybrid-knots), in (0, 1) "
         f"({d.hybrid_split:.3g})",
     )
     o.add_argument(
         "--hybrid-knots",
         type=cli.positive_int("--hybrid-knots"),
-        default=1,
+        default=d.hybrid_knots,
         metavar="K0",
         help="knots of the hybrid's CMA-ES phase, at most --knots (1: constant gains); its "
-        "schedule is refined to --knots for the gradient phase",
+        f"schedule is refined to --knots for the gradient phase ({d.hybrid_knots})",
     )
     o.add_argument(
         "--knots",
@@ -176,16 +187,27 @@ def add_parser(sub, S) -> None:
     o.add_argument(
         "--smooth",
         type=cli.finite("--smooth"),
-        default=None,
+        default=own.get("smooth"),
         help="weight of the schedule's knot-to-knot roughness in the gradient methods' cost "
-        f"({SCHEDULED_SMOOTH:g} with knots, 0 for constant gains)",
+        + (
+            f"({own['smooth']:g})"
+            if "smooth" in own
+            else f"({SCHEDULED_SMOOTH:g} with knots, 0 for constant gains)"
+        ),
     )
     o.add_argument(
         "--budget",
         type=cli.finite("--budget"),
         metavar="SECONDS",
+        default=d.budget,
         help="stop after this much tuning time (compilation excluded); learning-rate "
-        "schedules run over it (default: count --steps)",
+        "schedules run over it (default: "
+        + (
+            "count --steps"
+            if d.budget is None
+            else f"{d.budget:g}, unless --steps or --checkpoint is given"
+        )
+        + ")",
     )
     o.add_argument(
         "--steps",
@@ -200,6 +222,12 @@ def add_parser(sub, S) -> None:
         help="CMA-ES population (4 + 3 ln d for d parameters)",
     )
     o.add_argument(
+        "--sigma0",
+        type=cli.finite("--sigma0"),
+        default=d.sigma0,
+        help=f"CMA-ES initial step, in the reparameterised gains ({d.sigma0:g})",
+    )
+    o.add_argument(
         "--warm-start",
         type=cli.finite("--warm-start"),
         metavar="T_SHORT",
@@ -208,9 +236,13 @@ def add_parser(sub, S) -> None:
     o.add_argument(
         "--lr",
         type=cli.finite("--lr"),
-        default=None,
-        help=f"learning rate, in the reparameterised gains ({SCHEDULED_LR:g} with knots, "
-        f"{d.lr:g} for constant gains)",
+        default=own.get("lr"),
+        help="learning rate, in the reparameterised gains "
+        + (
+            f"({own['lr']:g})"
+            if "lr" in own
+            else f"({SCHEDULED_LR:g} with knots, {d.lr:g} for constant gains)"
+        ),
     )
     o.add_argument(
         "--optimizer",
@@ -221,7 +253,7 @@ def add_parser(sub, S) -> None:
         "--schedule",
         choices=SCHEDULES,
         default=d.schedule,
-        help="learning-rate schedule (constant)",
+        help=f"learning-rate schedule ({d.schedule})",
     )
     o.add_argument(
         "--clip",
@@ -282,7 +314,7 @@ def add_parser(sub, S) -> None:
         metavar="N",
         help="gradient, lbfgs, hybrid (its gradient phase): after N validations without a new "
         "best, go back to the best gains with a fresh optimizer state and half the learning "
-        "rate; 0 never (0)",
+        f"rate; 0 never ({d.revert})",
     )
     r = tun.add_argument_group("output")
     r.add_argument(
@@ -518,8 +550,16 @@ def check(args: argparse.Namespace, S) -> _Prepared:
     plot = cli.check_output(args.plot, "--plot", cli.PLOT_FORMATS)
     if args.steps is not None and args.steps <= 0:
         raise BadInput(f"--steps must be > 0, got {args.steps}")
-    if args.budget is not None and args.budget <= 0:
-        raise BadInput(f"--budget must be > 0 seconds, got {args.budget:g}")
+    budget = args.budget
+    if not cli.given(args, "--budget") and (args.steps is not None or args.checkpoint):
+        budget = None  # a system's default budget gives way to a count of steps
+    if budget is not None and budget <= 0:
+        raise BadInput(f"--budget must be > 0 seconds, got {budget:g}")
+    if not (math.isfinite(args.sigma0) and args.sigma0 > 0):
+        raise BadInput(f"--sigma0 must be > 0, got {args.sigma0:g}")
+    hybrid_knots = args.hybrid_knots
+    if not cli.given(args, "--hybrid-knots"):
+        hybrid_knots = min(hybrid_knots, args.knots)  # a default coarser than --knots
     import importlib.util
 
     from .defaults import CLI_FALLBACK_METHOD, CLI_METHOD
@@ -538,12 +578,12 @@ def check(args: argparse.Namespace, S) -> _Prepared:
             raise BadInput(
                 f"--method {method} needs the 'cmaes' package: pip install 'bsmc_jax[cmaes]'"
             )
-    if args.checkpoint and (args.budget is not None or method in ("cmaes", "hybrid")):
+    if args.checkpoint and (budget is not None or method in ("cmaes", "hybrid")):
         raise BadInput(
             "--checkpoint works with --method gradient or lbfgs counted in --steps, "
             "not with --budget or CMA-ES"
         )
-    steps = args.steps if args.steps is not None else (10**9 if args.budget else 60)
+    steps = args.steps if args.steps is not None else (10**9 if budget else 60)
     if args.resume and not args.checkpoint:
         raise BadInput("--resume needs --checkpoint DIR")
     if args.checkpoint:
@@ -608,8 +648,9 @@ def check(args: argparse.Namespace, S) -> _Prepared:
             steps=steps,
             knots=args.knots,
             method=method,
-            budget=args.budget,
+            budget=budget,
             popsize=args.popsize,
+            sigma0=args.sigma0,
             warm_T=args.warm_start,
             smooth=(
                 args.smooth
@@ -627,7 +668,7 @@ def check(args: argparse.Namespace, S) -> _Prepared:
             patience=args.patience,
             revert=args.revert,
             hybrid_split=args.hybrid_split,
-            hybrid_knots=args.hybrid_knots,
+            hybrid_knots=hybrid_knots,
             u_max=u_max,
             bounds_state=tuple(cli.bounds_of(args, S).items()),
         )
@@ -690,10 +731,11 @@ def run(args: argparse.Namespace, S) -> int:
     how = {
         "gradient": f"gradient ({cfg.optimizer}, lr {cfg.lr:g} {cfg.schedule}, --grad {cfg.grad})",
         "lbfgs": "L-BFGS (optax, zoom line search)",
-        "cmaes": "CMA-ES (cmaes)",
+        "cmaes": f"CMA-ES (cmaes, sigma0 {cfg.sigma0:g})",
         "hybrid": "hybrid: CMA-ES on "
         + ("constant gains" if cfg.hybrid_knots == 1 else f"a {cfg.hybrid_knots}-knot schedule")
-        + f", then {cfg.optimizer} on the schedule",
+        + f" (sigma0 {cfg.sigma0:g}) for {cfg.hybrid_split:.0%} of the run, then "
+        f"{cfg.optimizer} (lr {cfg.lr:g}) on the schedule",
     }[cfg.method]
     if fallback:
         hint = ": pip install 'bsmc_jax[cmaes]'" if "cmaes" in fallback else ""
@@ -703,9 +745,12 @@ def run(args: argparse.Namespace, S) -> int:
         )
     elif not cli.given(args, "--method"):
         how += " — the default, best at the default settings in experiments/bench_tuners.py"
+        if S.tune_defaults:
+            how += f"; with the {S.name}'s own settings (docs/tuning.md)"
     limit = f"{cfg.budget:g} s budget" if cfg.budget is not None else f"{cfg.steps} steps"
     print(
-        f"bsmc tune: {cfg.n_train} training + {cfg.n_val} validation scenarios, T = {cfg.T:g} s, "
+        f"bsmc tune: {cfg.n_train} training{' (fresh each step)' if cfg.resample else ''} + "
+        f"{cfg.n_val} validation scenarios, T = {cfg.T:g} s, "
         f"dt = {cfg.dt:g} s, {cfg.mode}, u_max = {cfg.u_max:g} {S.input_unit}, {gains_kind}, "
         f"{limit}, {args.dtype}\nmethod: {how}",
         flush=True,

@@ -100,7 +100,11 @@ class SystemInfo:
         lqr_q, lqr_r: default LQR weights (state and input).
         tune_u_max: actuator limit ``bsmc tune`` assumes by default [input unit].
         schedule_variable: the state scheduled gains follow by default (the unactuated
-            coordinate), and ``schedule_span`` the largest ``|x|`` its knots reach by default.
+            coordinate, unless another did better), and ``schedule_span`` the largest ``|x|``
+            its knots reach by default.
+        tune_defaults: ``bsmc tune``'s defaults that differ for this system, by
+            :class:`tuning.config.TuneConfig` field name (the CLI's own defaults, like its
+            ``--knots 16``; ``TuneConfig.for_system`` does not apply them).
     """
 
     name: ClassVar[str]
@@ -127,6 +131,7 @@ class SystemInfo:
     tune_u_max: ClassVar[float] = 30.0
     schedule_variable: ClassVar[str]
     schedule_span: ClassVar[float]
+    tune_defaults: ClassVar[dict[str, Any]] = {}
 
     # --- derived metadata -----------------------------------------------------------------
 
@@ -298,8 +303,24 @@ class CraneInfo(SystemInfo):
     default_eta = CRANE_ETA
     default_gamma = CRANE_GAMMA
     default_variant = "exact"
-    schedule_variable = "phi"
-    schedule_span = 0.35  # rad: past the sampled |φ0| ≤ 0.3
+    # On the trolley position: a 4-knot schedule on |p| reached 8–9 % below the shipped
+    # gains where one on the swing angle |φ| reached 5 % (docs/tuning.md, the crane).
+    schedule_variable = "p"
+    schedule_span = 1.5  # m: the sampled |p0| ≤ 1.5
+    # What reached 10 % below the shipped gains (docs/tuning.md): CMA-ES on a 4-knot
+    # schedule, small steps, fresh training scenarios each generation (a fixed 32 overfit),
+    # then Adam on the 16 knots, within 5 minutes.
+    tune_defaults = {
+        "n_train": 64,
+        "resample": True,
+        "budget": 300.0,
+        "sigma0": 0.3,
+        "hybrid_knots": 4,
+        "hybrid_split": 0.85,
+        "lr": 0.03,
+        "smooth": 0.0,
+        "revert": 2,
+    }
     ranges = {
         "p0": (-1.5, 1.5),
         "p_dot0": (-0.2, 0.2),
