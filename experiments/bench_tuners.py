@@ -24,8 +24,8 @@ Prints one table per system and writes ``--json`` and ``--plot`` (test cost per 
 
 Usage: ``python experiments/bench_tuners.py [--system cart-pole] [--seeds 0 1 2]
 [--knots 1 4 16] [--budget 30] [--resample] [--restarts N] [--json FILE] [--plot FILE.png]``;
-``--resample`` gives the gradient steps (the gradient method's and the hybrid's) a fresh
-training batch at every step, ``--restarts N`` runs N perturbed gradient starts vmapped.
+``--resample`` gives every gradient step and CMA-ES generation (the hybrid's included) a
+fresh training batch, ``--restarts N`` runs N perturbed gradient starts vmapped.
 """
 
 from __future__ import annotations
@@ -134,9 +134,10 @@ def run_case(system: str, seed: int, knots: int, args) -> dict:
             base, objective=dataclasses.replace(base.objective, aggregate="cvar", alpha=alpha)
         )
     tuner = Tuner(base)
-    # With --resample the gradient steps (the gradient method's and the hybrid's second
-    # phase) draw a fresh training batch at every step; validation and CMA-ES see the same
-    # batches as without it.
+    # With --resample every gradient step and CMA-ES generation (the hybrid's too) draws a
+    # fresh training batch, as `bsmc tune --resample` does; validation and random search
+    # see the same batches as without it. (Before CMA-ES resampled, runs documented in
+    # docs/tuning.md had CMA-ES on the fixed batch.)
     gtuner = Tuner(dataclasses.replace(base, resample=True)) if args.resample else tuner
     # With --restarts N the gradient method runs N perturbed starts vmapped together (its
     # validation keeps the best of them); the hybrid keeps one.
@@ -158,7 +159,7 @@ def run_case(system: str, seed: int, knots: int, args) -> dict:
         "gradient": (
             Averaged(GradientMethod(rtuner), args.ema) if args.ema else GradientMethod(rtuner)
         ),
-        "cmaes": CMAESMethod(tuner),
+        "cmaes": CMAESMethod(gtuner),
         "hybrid": HybridMethod(gtuner),
         "hybrid-coarse": HybridMethod(gtuner, cmaes_knots=min(args.coarse_knots, knots)),
         "random": RandomSearch(tuner, pop, seed),
@@ -268,7 +269,8 @@ def main() -> None:
     ap.add_argument(
         "--resample",
         action="store_true",
-        help="gradient steps draw a fresh training batch each step (bsmc tune --resample)",
+        help="gradient steps and CMA-ES generations draw a fresh training batch each unit "
+        "(bsmc tune --resample)",
     )
     ap.add_argument(
         "--restarts",

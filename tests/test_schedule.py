@@ -224,6 +224,9 @@ class _Quadratic:
         z = np.asarray(z)
         return np.sum((z - self.z_star) ** 2, axis=(1, 2)), None
 
+    def train_batch(self, unit):
+        return self.train
+
 
 def test_cmaes_through_the_tuner_finds_a_known_optimum():
     pytest.importorskip("cmaes", reason="CMA-ES needs the cmaes extra")
@@ -293,6 +296,43 @@ def test_the_hybrid_on_coarse_knots_hands_its_mean_to_the_gradient_refined():
         dataclasses.replace(cfg, hybrid_knots=4)
     with pytest.raises(TuneError, match="CMA-ES knots must be an integer from 1 to the 3"):
         HybridMethod(fake, cmaes_knots=4)  # the benchmark's own coarse knots, checked alike
+
+
+def test_with_resample_each_cmaes_generation_draws_the_minibatch_of_its_count():
+    """``--resample`` gives every CMA-ES generation fresh training scenarios, drawn as a
+    gradient step at that step count draws them; without it, the fixed batch."""
+    pytest.importorskip("cmaes", reason="CMA-ES needs the cmaes extra")
+    from bsmc_jax import sample_scenarios
+
+    cfg = dataclasses.replace(TINY, T=1.0, knots=1, method="cmaes", resample=True, restarts=1)
+    tuner = Tuner(cfg)
+    seen, real = [], tuner.evaluate
+    tuner.evaluate = lambda z, sc: (seen.append(np.asarray(sc.x0)), real(z, sc))[1]
+    m = CMAESMethod(tuner)
+    for _ in range(2):
+        m.advance(tuner, 0.0)
+    key = jax.random.key(cfg.seeds["minibatch"])
+    for g, x0 in enumerate(seen):
+        ref = sample_scenarios(jax.random.fold_in(key, g), cfg.n_train, cfg.ranges, jnp.float64)
+        # jitted against eager: the same draws up to rounding (other draws differ by O(1))
+        np.testing.assert_allclose(x0, np.asarray(ref.x0), rtol=1e-12, atol=1e-15)
+    assert not np.array_equal(seen[0], seen[1])
+    fixed = Tuner(dataclasses.replace(cfg, resample=False))
+    assert fixed.train_batch(5) is fixed.train
+
+
+def test_the_hybrids_gradient_steps_draw_on_after_its_cmaes_generations():
+    pytest.importorskip("cmaes", reason="CMA-ES needs the cmaes extra")
+    from tuning.tuner import HybridMethod
+
+    cfg = dataclasses.replace(TINY, T=1.0, knots=2, method="hybrid", resample=True, restarts=1)
+    tuner = Tuner(cfg)
+    m = HybridMethod(tuner)
+    for progress in (0.0, 0.1, 0.2):  # three generations (the CMA-ES share is 1/3)
+        m.advance(tuner, progress)
+    assert m.grad is None and m.cmaes.generation == 3
+    m.advance(tuner, 0.5)  # the first gradient step draws minibatch 3, then counts on
+    assert int(m.grad.state.step) == 4
 
 
 @pytest.mark.slow

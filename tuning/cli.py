@@ -133,7 +133,7 @@ def add_parser(sub, S) -> None:
         "--resample",
         action=argparse.BooleanOptionalAction,
         default=d.resample,
-        help="draw a new training minibatch every step (default: "
+        help="draw a new training minibatch every step or CMA-ES generation (default: "
         + ("yes" if d.resample else "a fixed batch")
         + ")",
     )
@@ -749,7 +749,7 @@ def run(args: argparse.Namespace, S) -> int:
             how += f"; with the {S.name}'s own settings (docs/tuning.md)"
     limit = f"{cfg.budget:g} s budget" if cfg.budget is not None else f"{cfg.steps} steps"
     print(
-        f"bsmc tune: {cfg.n_train} training{' (fresh each step)' if cfg.resample else ''} + "
+        f"bsmc tune: {cfg.n_train} training{' (fresh each unit)' if cfg.resample else ''} + "
         f"{cfg.n_val} validation scenarios, T = {cfg.T:g} s, "
         f"dt = {cfg.dt:g} s, {cfg.mode}, u_max = {cfg.u_max:g} {S.input_unit}, {gains_kind}, "
         f"{limit}, {args.dtype}\nmethod: {how}",

@@ -301,14 +301,16 @@ class Tuner:
         loss = make_loss(cfg)
         minibatch_key = jax.random.key(cfg.seeds["minibatch"])
 
-        def minibatch(state: TrainState, train):
-            if not cfg.resample:
-                return train
-            key = jax.random.fold_in(minibatch_key, state.step)
+        def draw(unit):
+            """The resampled training batch of unit ``unit`` (a step or a generation)."""
+            key = jax.random.fold_in(minibatch_key, unit)
             train = sample_scenarios(key, cfg.n_train, cfg.ranges, dtype=self.dtype)
             if self.sharding is not None:
                 train = jax.lax.with_sharding_constraint(train, self.sharding)
             return train
+
+        def minibatch(state: TrainState, train):
+            return draw(state.step) if cfg.resample else train
 
         def one_start(z, opt_state, scenarios, lr):
             (J, parts), g = vg(z, scenarios)
@@ -358,6 +360,7 @@ class Tuner:
             "step": jax.jit(step),
             "lbfgs": jax.jit(lbfgs_step),
             "evaluate": jax.jit(evaluate),
+            "draw": jax.jit(draw),
         }
 
     def _compiled_for(self, name: str, args: tuple):
@@ -387,6 +390,13 @@ class Tuner:
 
     def lbfgs_step(self, state: TrainState, train):
         return self._call("lbfgs", state, train, self.place(jnp.asarray(0.0, self.dtype)))
+
+    def train_batch(self, unit: int):
+        """The training scenarios of unit ``unit`` (0, 1, ...): the fixed batch, or with
+        ``resample`` the minibatch a gradient step at that step count draws."""
+        if not self.cfg.resample:
+            return self.train
+        return self._call("draw", jnp.asarray(unit, jnp.int32))
 
     def place(self, tree):
         """``tree`` replicated on the devices the batch is sharded over (as the step returns
@@ -518,6 +528,7 @@ class CMAESMethod:
         )
         self.best = (math.inf, z0)
         self.cfg = cfg
+        self.generation = 0  # draws the generation's training batch with --resample
 
     def evaluated(self, z: np.ndarray) -> np.ndarray:
         """Rows ``z`` (``(n, *shape)``) as the tuner evaluates them: a coarser schedule than
@@ -527,13 +538,15 @@ class CMAESMethod:
 
     def prepare(self, tuner: Tuner) -> None:
         pop = self.evaluated(np.zeros((self.es.population_size, *self.shape)))
-        tuner.compile("evaluate", tuner.place(jnp.asarray(pop, tuner.dtype)), tuner.train)
+        train = tuner.train_batch(0)  # compiles the draw too, with --resample
+        tuner.compile("evaluate", tuner.place(jnp.asarray(pop, tuner.dtype)), train)
         tuner.compile("evaluate", tuner.place(jnp.asarray(pop[:1], tuner.dtype)), tuner.val)
 
     def advance(self, tuner: Tuner, progress: float) -> tuple[float, bool]:
         del progress
         xs = np.stack([self.es.ask() for _ in range(self.es.population_size)])
-        J, _ = tuner.evaluate(self.evaluated(xs), tuner.train)
+        J, _ = tuner.evaluate(self.evaluated(xs), tuner.train_batch(self.generation))
+        self.generation += 1
         J = np.asarray(J, np.float64)
         # A non-finite cost ranks last; CMA-ES itself needs finite values.
         ranked = np.where(np.isfinite(J), J, np.finfo(np.float64).max / 4)
@@ -572,7 +585,10 @@ class HybridMethod:
         if self.grad is None:
             z = refine(self.cmaes.candidates()[0], tuner.cfg)
             theta = np.asarray(to_gains(jnp.asarray(z), tuner.cfg.bounds))
-            self.grad = GradientMethod(tuner, state=tuner.init_state(theta))
+            state = tuner.init_state(theta)
+            # With --resample the gradient steps draw on after CMA-ES's generations.
+            step = jnp.asarray(self.cmaes.generation, state.step.dtype)
+            self.grad = GradientMethod(tuner, state=state._replace(step=tuner.place(step)))
         p = (progress - split) / (1.0 - split)
         return self.grad.advance(tuner, p)
 
