@@ -60,14 +60,7 @@ def add_parser(sub, S) -> None:
 
     own = S.tune_defaults  # this system's own defaults, by TuneConfig field
     d = types.SimpleNamespace(
-        **{
-            **vars(TUNE),
-            "resample": False,
-            "budget": None,
-            "sigma0": 0.5,
-            "hybrid_knots": 1,
-            **own,
-        },
+        **{**vars(TUNE), **own},
         variant=S.default_variant,
         u_max=S.tune_u_max,
         bounds=types.SimpleNamespace(low=BOUNDS_LOW, high=BOUNDS_HIGH),

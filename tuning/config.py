@@ -159,7 +159,7 @@ class TuneConfig:
     epsilon: float = 0.01
     n_train: int = _D.n_train
     n_val: int = _D.n_val
-    resample: bool = False
+    resample: bool = _D.resample
     seed: int = _D.seed
     T: float = _D.T
     dt: float = _D.dt
@@ -181,14 +181,14 @@ class TuneConfig:
     schedule_variable: str | None = None  # None: the system's default
     schedule_span: float | None = None  # largest knot; None: the system's default
     method: str = _D.method
-    budget: float | None = None  # seconds of tuning (compilation excluded); None: `steps`
+    budget: float | None = _D.budget  # seconds of tuning (compilation excluded); None: `steps`
     popsize: int | None = None  # CMA-ES population; None: 4 + ⌊3 ln d⌋
-    sigma0: float = 0.5  # CMA-ES initial step, in z
+    sigma0: float = _D.sigma0  # CMA-ES initial step, in z
     warm_T: float | None = None  # short horizon of a warm start; None: none
     warm_fraction: float = 0.5  # share of the run on the short horizon (at most 0.7)
     smooth: float = _D.smooth  # weight of the schedule's roughness in the gradient methods' cost
     hybrid_split: float = _D.hybrid_split  # share of a hybrid run on CMA-ES over constant gains
-    hybrid_knots: int = 1  # knots of the hybrid's CMA-ES phase (1: constant gains)
+    hybrid_knots: int = _D.hybrid_knots  # knots of the hybrid's CMA-ES phase (1: constant gains)
 
     @classmethod
     def for_system(cls, system: str, **kwargs) -> TuneConfig:

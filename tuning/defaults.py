@@ -50,4 +50,8 @@ TUNE = types.SimpleNamespace(
     knots=1,
     smooth=0.0,
     hybrid_split=1.0 / 3.0,
+    hybrid_knots=1,
+    resample=False,
+    budget=None,
+    sigma0=0.5,
 )

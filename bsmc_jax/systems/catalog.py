@@ -307,9 +307,9 @@ class CraneInfo(SystemInfo):
     # gains where one on the swing angle |φ| reached 5 % (docs/tuning.md, the crane).
     schedule_variable = "p"
     schedule_span = 1.5  # m: the sampled |p0| ≤ 1.5
-    # What reached 10 % below the shipped gains (docs/tuning.md): CMA-ES on a 4-knot
-    # schedule, small steps, fresh training scenarios each generation (a fixed 32 overfit),
-    # then Adam on the 16 knots, within 5 minutes.
+    # The best measured over three seeds, 6–10 % below the shipped gains in 5 minutes
+    # (docs/tuning.md): CMA-ES on a 4-knot schedule with small steps, fresh training
+    # scenarios every generation and step (a fixed batch overfit), then Adam on 16 knots.
     tune_defaults = {
         "n_train": 64,
         "resample": True,
