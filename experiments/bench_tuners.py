@@ -187,7 +187,7 @@ def run_case(system: str, seed: int, knots: int, args) -> dict:
     stale = dict.fromkeys(methods, 0)  # validations since the last new best
 
     def validate(name, m):
-        z = np.array(m.candidates())  # a copy: CMA-ES updates its mean in place
+        z = np.asarray(m.candidates())  # CMA-ES's candidates() is a copy already
         J = np.asarray(tuner.evaluate(z, tuner.val)[0])
         k = int(np.nanargmin(np.where(np.isfinite(J), J, np.inf)))
         if J[k] < best[name][0]:
