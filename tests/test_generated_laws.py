@@ -70,12 +70,17 @@ def test_generated_law_equals_the_ad_law_in_value_and_gradient(name, variant):
     ((ur, (sr, cr)), (gt_r, gx_r)) = evaluate("ad")
     scale = np.median(np.abs(np.asarray(ur)))
     assert _rel(uf, ur, 1e-3 * scale) <= 1e-10
-    assert _rel(sf, sr, 1e-6) <= 1e-10
-    assert _rel(cf, cr, 1e-6) <= 1e-10
-    # gradients: relative to each entry, or for entries far below their column's largest
-    # (where the rounding of larger terms that cancel dominates) to 1e-3 of that largest
-    floor_t = 1e-3 * np.max(np.abs(np.asarray(gt_r)), axis=0)
-    floor_x = 1e-3 * np.max(np.abs(np.asarray(gx_r)), axis=0)
+    # s and the coefficient: relative to each entry, or for entries below a millionth of
+    # their column's largest to that millionth — along a trajectory s4 = z2 - θ2* cancels
+    # terms of order one down to ~1e-5, where the two laws' roundings (~5e-15, and they
+    # differ from one CPU to another) are 5e-10 of the entry.
+    assert _rel(sf, sr, 1e-6 * np.max(np.abs(np.asarray(sr)), axis=0)) <= 1e-10
+    assert _rel(cf, cr, 1e-6 * np.max(np.abs(np.asarray(cr)), axis=0)) <= 1e-10
+    # gradients: relative to each entry, or for entries below 1 % of their column's largest
+    # (where the rounding of larger terms that cancel dominates) to 1 % of that largest;
+    # e.g. ∂u/∂γ4 is proportional to tanh(s4/ε) and inherits s4's relative error above
+    floor_t = 1e-2 * np.max(np.abs(np.asarray(gt_r)), axis=0)
+    floor_x = 1e-2 * np.max(np.abs(np.asarray(gx_r)), axis=0)
     assert _rel(gt_f, gt_r, floor_t) <= 1e-10
     assert _rel(gx_f, gx_r, floor_x) <= 1e-10
 
