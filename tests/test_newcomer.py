@@ -123,6 +123,27 @@ def test_interrupt_at_start_up_is_one_line_status_130_nothing_written(tmp_path):
     assert list(tmp_path.iterdir()) == []
 
 
+def test_an_interrupt_while_jax_starts_is_held_to_the_end_of_that_block():
+    """JAX's extension modules call Python while they initialise; an interrupt raised inside
+    such a call aborted the process (status -6), so ``bsmc`` holds it until JAX is imported."""
+    from bsmc_jax.cli import common
+
+    previous, hook = signal.getsignal(signal.SIGINT), sys.unraisablehook
+    reached = []
+    try:
+        common.catch_interrupts()
+        with pytest.raises(KeyboardInterrupt):
+            with common.deferred_interrupts():
+                os.kill(os.getpid(), signal.SIGINT)
+                time.sleep(0.05)  # the handler runs here, and must not raise
+                reached.append(common.interrupted())
+        assert reached == [True]
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        sys.unraisablehook = hook
+        common._interrupt.update(seen=False, defer=False)
+
+
 @pytest.mark.slow
 def test_interrupt_mid_batch_reports_only_what_finished(tmp_path):
     args = ["batch", "--n", "4096", "--chunk", "128", "--T", "3", "--dt", "0.005",

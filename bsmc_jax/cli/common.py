@@ -6,10 +6,12 @@ from the ``tuning`` package) build on it.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import difflib
 import math
 import os
 import re
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, NamedTuple, NoReturn
 
@@ -39,7 +41,7 @@ def examples(*lines: str) -> str:
     return "examples:\n" + "\n".join(f"  {line}" for line in lines)
 
 
-_interrupt = {"seen": False}
+_interrupt = {"seen": False, "defer": False}
 
 
 def catch_interrupts() -> None:
@@ -53,7 +55,8 @@ def catch_interrupts() -> None:
 
     def handler(signum: int, frame: Any) -> None:
         _interrupt["seen"] = True
-        raise KeyboardInterrupt
+        if not _interrupt["defer"]:
+            raise KeyboardInterrupt
 
     try:
         signal.signal(signal.SIGINT, handler)
@@ -69,6 +72,23 @@ def catch_interrupts() -> None:
             default(unraisable)
 
     sys.unraisablehook = quiet
+
+
+@contextlib.contextmanager
+def deferred_interrupts() -> Iterator[None]:
+    """Hold a Ctrl-C (noted by :func:`catch_interrupts`) until the block ends, then raise it.
+
+    For importing JAX: its extension modules call back into Python while they initialise,
+    and a ``KeyboardInterrupt`` raised inside such a callback cannot cross their C++ frames
+    (the process aborted with ``terminate called after throwing an instance of
+    'nanobind::python_error'``)."""
+    before = _interrupt["defer"]
+    _interrupt["defer"] = True
+    try:
+        yield
+    finally:
+        _interrupt["defer"] = before
+    check_interrupt()
 
 
 def check_interrupt() -> None:

@@ -23,6 +23,7 @@ from .common import (
     configure_cpu_loops,
     configure_cpu_vector_width,
     configure_host_devices,
+    deferred_interrupts,
     interrupted,
 )
 
@@ -118,9 +119,11 @@ def main(argv: list[str] | None = None) -> int:
             # Every error in the options and input files, answered before JAX is imported;
             # ``run`` takes what it found from ``args._checked``.
             args._checked = command.check(args, system_cls)
-        from ..systems import system_class  # the model, and JAX, only now
+        with deferred_interrupts():  # a Ctrl-C inside JAX's native start-up must wait
+            from ..systems import system_class  # the model, and JAX, only now
 
-        rc = command.run(args, system_class(system_cls.name))
+            model = system_class(system_cls.name)
+        rc = command.run(args, model)
         if interrupted() and rc != 130:  # a Ctrl-C swallowed on the way; the work finished
             print("bsmc: interrupted, after the run had finished and written its outputs",
                   file=sys.stderr)  # fmt: skip
