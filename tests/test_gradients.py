@@ -27,8 +27,9 @@ def _cost(variant):
 def test_gain_gradient_matches_central_differences(variant):
     theta0 = jnp.concatenate([Gains().eta, jnp.array([0.05, 0.08, 0.03, 0.1])])
     cost = _cost(variant)
-    value, grad = jax.jit(jax.value_and_grad(cost))(theta0)
-    f = jax.jit(cost)
+    vg = jax.jit(jax.value_and_grad(cost))
+    value, grad = vg(theta0)
+    f = lambda theta: vg(theta)[0]  # noqa: E731  (the differences reuse the one compiled program)
     h = 1e-5
     eye = jnp.eye(8)
     fd = jnp.array([(f(theta0 + h * e) - f(theta0 - h * e)) / (2 * h) for e in eye])

@@ -146,6 +146,8 @@ def test_an_interrupt_while_jax_starts_is_held_to_the_end_of_that_block():
 
 @pytest.mark.slow
 def test_interrupt_mid_batch_reports_only_what_finished(tmp_path):
+    """Ctrl-C after a few chunks: the finished scenarios are written, the summary says the
+    run was interrupted, every count refers to what finished, and the status is 130."""
     args = ["batch", "--n", "4096", "--chunk", "128", "--T", "3", "--dt", "0.005",
             "--out", "m.csv", "--summary", "s.json"]  # fmt: skip
     p = subprocess.Popen(
@@ -167,6 +169,7 @@ def test_interrupt_mid_batch_reports_only_what_finished(tmp_path):
     rows = list(csv.DictReader(open(tmp_path / "m.csv")))
     assert s["interrupted"] is True and s["n"] == len(rows) == s["settings"]["n_done"]
     assert 0 < len(rows) < 4096 and s["settings"]["n"] == 4096
+    assert len(rows) % 128 == 0  # whole chunks only, written atomically
     assert sum(s["status_counts"].values()) == len(rows)
     assert f"({s['n_success']}/{len(rows)})" in out
     assert f"{len(rows)} of 4096 scenarios finished" in out

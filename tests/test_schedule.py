@@ -134,8 +134,9 @@ def test_objective_gradient_in_the_knot_parameters_matches_central_differences()
     loss = make_loss(TINY)
     z = jnp.asarray(from_gains(TINY.init_theta, TINY.bounds))
     z = z + 0.3 * jnp.asarray(np.random.default_rng(4).standard_normal(z.shape))
-    g = np.asarray(jax.grad(lambda z_: loss(z_, tuner.train)[0])(z))
-    f = jax.jit(lambda z_: loss(z_, tuner.train)[0])
+    vg = jax.jit(jax.value_and_grad(lambda z_: loss(z_, tuner.train)[0]))
+    g = np.asarray(vg(z)[1])
+    f = lambda z_: vg(z_)[0]  # noqa: E731  (the differences reuse the one compiled program)
     assert np.count_nonzero(g) > 8  # more than one knot's gains move the cost
     for idx in [(0, 0), (1, 2), (2, 5), (1, 7), (0, 4)]:
         e = np.zeros(z.shape)

@@ -313,8 +313,9 @@ def test_gain_gradient_matches_central_differences(name, variant):
         return jnp.sum(traj.t[:, None] * w * traj.x**2) * DT + 0.01 * jnp.sum(traj.u**2) * DT
 
     theta0 = jnp.concatenate([jnp.asarray(system.default_eta), jnp.array([0.05, 0.08, 0.03, 0.1])])
-    value, grad = jax.jit(jax.value_and_grad(cost))(theta0)
-    f = jax.jit(cost)
+    vg = jax.jit(jax.value_and_grad(cost))
+    value, grad = vg(theta0)
+    f = lambda theta: vg(theta)[0]  # noqa: E731  (the differences reuse the one compiled program)
 
     def central(h):
         return np.array([(f(theta0 + h * e) - f(theta0 - h * e)) / (2 * h) for e in jnp.eye(8)])

@@ -39,17 +39,28 @@ def test_simulate_writes_the_systems_columns(tmp_path, capsys, name):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", ["crane", "tora"])
-def test_batch_and_tune_round_trip(tmp_path, capsys, name):
-    """`bsmc tune --system NAME` writes a schema-2 file for NAME; `bsmc batch --gains` on the
-    recorded validation scenarios reproduces its recorded validation metrics."""
-    g = tmp_path / "g.json"
+@pytest.mark.parametrize("name, knots", [("crane", 1), ("tora", 2)])
+def test_batch_and_tune_round_trip(tmp_path, capsys, name, knots):
+    """`bsmc tune --system NAME` writes a schema-2 file for NAME, of constant gains for one
+    knot and of a schedule for more; `bsmc batch --gains` on the recorded validation
+    scenarios reproduces its recorded validation metrics. (As many training as validation
+    scenarios: the run's evaluations and metrics of both then share compiled programs.)"""
+    g, png = tmp_path / "g.json", tmp_path / "curve.png"
     rc = main(["tune", "--system", name, "--T", "1", "--dt", "0.01", "--steps", "1",
-               "--train", "2", "--val", "3", "--knots", "2", "--method", "gradient",
-               "--out", str(g)])  # fmt: skip
+               "--train", "3", "--val", "3", "--knots", str(knots), "--method", "gradient",
+               "--out", str(g), "--plot", str(png)])  # fmt: skip
     assert rc == 0
+    text = capsys.readouterr().out
+    assert f"method: gradient (adam, lr {0.03 if knots == 1 else 0.1:g}" in text
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     doc = json.loads(g.read_text())
     assert doc["schema"] == "bsmc-gains/2" and doc["system"] == name
+    if knots == 1:  # constant gains: four numbers each, no schedule
+        assert set(doc["gains"]) == {"eta", "gamma"} and len(doc["gains"]["eta"]) == 4
+        assert "constant gains" in text
+    else:
+        assert doc["gains"]["variable"] == SYSTEMS[name].schedule_variable
+        assert len(doc["gains"]["eta"]) == knots
     spec = load_gains_file(g)
     assert spec.system == name
     val = doc["metrics"]["validation"]

@@ -42,24 +42,16 @@ def _run(args, cwd):
 
 
 @pytest.fixture(scope="module")
-def tuned(tmp_path_factory):
-    d = tmp_path_factory.mktemp("tune")
-    args = [*TINY, "--knots", "1", "--method", "gradient", "--out", "g.json", "--plot",
-            "curve.png", "--seed", "5"]  # fmt: skip
-    res = _run(["tune", *args], d)
-    return d, res
-
-
-@pytest.fixture(scope="module")
 def tuned_scheduled(tmp_path_factory):
     d = tmp_path_factory.mktemp("tune_scheduled")
     args = [*TINY, "--knots", "3", "--out", "g.json", "--plot", "curve.png", "--seed", "5"]
     return d, _run(["tune", *args], d)
 
 
-@pytest.mark.parametrize("which", ["constant", "scheduled"])
-def test_tune_writes_a_gains_file_whose_metrics_bsmc_batch_reproduces(which, request):
-    d, res = request.getfixturevalue("tuned" if which == "constant" else "tuned_scheduled")
+def test_tune_writes_a_gains_file_whose_metrics_bsmc_batch_reproduces(tuned_scheduled):
+    """The default method on a schedule, as a user runs it (a subprocess); constant gains
+    through the CLI: ``tests/test_systems_cli.py::test_batch_and_tune_round_trip[crane]``."""
+    d, res = tuned_scheduled
     assert res.returncode == 0, res.stderr
     doc = json.loads((d / "g.json").read_text())
     assert doc["schema"] == "bsmc-gains/2" and doc["system"] == "cart-pole"
@@ -71,15 +63,12 @@ def test_tune_writes_a_gains_file_whose_metrics_bsmc_batch_reproduces(which, req
     sc = prov["scenarios"]
     assert sc["validation"] == {"seed": 6, "n": 3} and sc["train"] == {"seed": 5, "n": 3}
     assert doc["controller"]["u_max"] == 30.0
-    if which == "scheduled":
-        g = doc["gains"]
-        assert g["variable"] == "theta" and g["knots"] == pytest.approx([0.0, 0.35, 0.7])
-        assert len(g["eta"]) == len(g["gamma"]) == 3 and prov["knots"] == 3
-        assert "tuned schedule (|theta| [rad]" in res.stdout
-    if which == "constant":
-        assert "method: gradient (adam, lr 0.03" in res.stdout
-    else:  # the default method, and why it is the default
-        assert "method: hybrid" in res.stdout and "the default" in res.stdout
+    g = doc["gains"]
+    assert g["variable"] == "theta" and g["knots"] == pytest.approx([0.0, 0.35, 0.7])
+    assert len(g["eta"]) == len(g["gamma"]) == 3 and prov["knots"] == 3
+    assert "tuned schedule (|theta| [rad]" in res.stdout
+    # the default method, and why it is the default
+    assert "method: hybrid" in res.stdout and "the default" in res.stdout
     assert "validation batch" in res.stdout and "initial" in res.stdout
     # Never worse than the start on validation: a run that did not beat it writes the start.
     m = doc["metrics"]

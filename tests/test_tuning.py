@@ -19,7 +19,6 @@ from tuning.tuner import (
     TuneError,
     Tuner,
     from_gains,
-    make_loss,
     to_gains,
     tune,
     value_and_grad,
@@ -81,11 +80,12 @@ def _loss_and_grads(cfg):
 def test_reverse_and_forward_gradients_agree_with_finite_differences():
     cfg = dataclasses.replace(TINY, objective=Objective(w_tv=0.01, w_overshoot=0.5))
     train, z0 = _loss_and_grads(cfg)
-    (J_rev, _), g_rev = jax.jit(value_and_grad(cfg))(z0, train)
+    rev = jax.jit(value_and_grad(cfg))
+    (J_rev, _), g_rev = rev(z0, train)
     (J_fwd, _), g_fwd = jax.jit(value_and_grad(dataclasses.replace(cfg, grad="fwd")))(z0, train)
     assert float(J_rev) == pytest.approx(float(J_fwd), rel=1e-12)
     np.testing.assert_allclose(np.asarray(g_fwd), np.asarray(g_rev), rtol=1e-8, atol=1e-12)
-    loss = jax.jit(lambda z: make_loss(cfg)(z, train)[0])
+    loss = lambda z: rev(z, train)[0][0]  # noqa: E731  (the differences reuse its program)
     h = 1e-5
     fd = np.array(
         [(float(loss(z0.at[i].add(h))) - float(loss(z0.at[i].add(-h)))) / (2 * h) for i in range(8)]

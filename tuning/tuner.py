@@ -179,6 +179,23 @@ def _local_parts(theta: jax.Array, scenarios, cfg: TuneConfig) -> ScenarioCost:
     return jax.vmap(one)(scenarios)
 
 
+#: :func:`batch_parts` traced once per configuration and argument shapes: a tuning run's
+#: value, gradient, L-BFGS line search and evaluations reuse one trace of the simulation
+#: instead of re-tracing it in Python for each (the L-BFGS step's tracing: 12 s -> 1.5 s on
+#: the 2-core CPU). XLA inlines it, so the compiled programs are those of the unwrapped code.
+_batch_parts_once = jax.jit(batch_parts, static_argnums=2)
+
+
+def _over_starts(f: Callable, z, opt_state, *shared):
+    """``f(z, opt_state, *shared)`` for each start (the leading axis of ``z`` and
+    ``opt_state``): vmapped, or for a single start called on it directly — the same values,
+    without a batching pass over the whole gradient's trace (2 s less tracing per step)."""
+    if z.shape[0] != 1:
+        return jax.vmap(f, in_axes=(0, 0) + (None,) * len(shared))(z, opt_state, *shared)
+    out = f(z[0], jax.tree.map(lambda a: a[0], opt_state), *shared)
+    return jax.tree.map(lambda a: a[None], out)
+
+
 def _has_noise(r: ScenarioRanges) -> bool:
     return any(max(abs(a), abs(b)) > 0 for k, (a, b) in r.values.items() if k.startswith("noise_"))
 
@@ -188,7 +205,7 @@ def make_loss(cfg: TuneConfig, penalised: bool = False) -> Callable:
     adds the schedule's roughness penalty (what the gradient methods minimise)."""
 
     def loss(z, scenarios):
-        parts = batch_parts(to_gains(z, cfg.bounds), scenarios, cfg)
+        parts = _batch_parts_once(to_gains(z, cfg.bounds), scenarios, cfg)
         J = aggregate(parts.cost, parts.diverged, cfg.objective)
         if penalised and cfg.smooth > 0 and z.ndim == 2 and z.shape[0] > 1:
             J = J + cfg.smooth * roughness(z)
@@ -323,9 +340,7 @@ class Tuner:
         def step(state: TrainState, train, lr):
             self.traces += 1
             train = minibatch(state, train)
-            z, opt_state, J, finite = jax.vmap(one_start, in_axes=(0, 0, None, None))(
-                state.z, state.opt_state, train, lr
-            )
+            z, opt_state, J, finite = _over_starts(one_start, state.z, state.opt_state, train, lr)
             return TrainState(z, opt_state, state.step + 1), J, finite
 
         lbfgs = optax.lbfgs()
@@ -347,9 +362,7 @@ class Tuner:
         def lbfgs_step(state: TrainState, train, lr):
             del lr  # the line search sets the step
             train = minibatch(state, train)
-            z, opt_state, J, finite = jax.vmap(lbfgs_start, in_axes=(0, 0, None))(
-                state.z, state.opt_state, train
-            )
+            z, opt_state, J, finite = _over_starts(lbfgs_start, state.z, state.opt_state, train)
             return TrainState(z, opt_state, state.step + 1), J, finite
 
         def evaluate(z, scenarios):
