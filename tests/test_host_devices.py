@@ -66,10 +66,13 @@ def test_only_the_batch_command_asks_for_wide_vectors(monkeypatch, tmp_path, cap
     cli_main = importlib.import_module("bsmc_jax.cli.main")
     calls = []
     monkeypatch.setattr(cli_main, "configure_cpu_vector_width", lambda: calls.append(1))
-    assert main(["simulate", "--T", "0.1", "--dt", "0.01"]) == 0
+    # The choice is made before the options are read: a refused option (status 2, before
+    # anything is simulated) shows it as well as a run would.
+    assert main(["simulate", "--T", "0"]) == 2
     assert calls == []
-    out = tmp_path / "m.csv"
-    assert main(["batch", "--n", "2", "--T", "0.1", "--dt", "0.01", "--out", str(out)]) == 0
+    assert main(["batch", "--n", "0"]) == 2
+    assert calls == [1]
+    assert main(["tune", "--steps", "0"]) == 2
     assert calls == [1]
     capsys.readouterr()
 

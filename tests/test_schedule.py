@@ -385,7 +385,8 @@ def test_scheduled_controller_runs_in_a_batch_scenario():
 
 @pytest.mark.slow
 def test_a_warm_start_tunes_on_the_short_horizon_for_its_share_only():
-    cfg = dataclasses.replace(TINY, warm_T=1.0, warm_fraction=0.5, steps=4, knots=1)
+    # (TINY's programs on the full horizon: compiled once for the tests above)
+    cfg = dataclasses.replace(TINY, warm_T=1.0, warm_fraction=0.5, steps=4)
     tuner, warm = Tuner(cfg), Tuner(dataclasses.replace(cfg, T=1.0, warm_T=None))
     seen = []
     for t in (tuner, warm):

@@ -102,7 +102,10 @@ def tiny_tuner():
 @pytest.mark.slow
 def test_step_compiles_once_and_lowers_the_training_cost(tiny_tuner):
     res = tune(TINY, tuner=tiny_tuner)
-    assert tiny_tuner.traces == 1  # steps 2..4 reused the compiled step
+    # steps 2..4 reused the compiled step (traced here, or by an earlier tuner of the same
+    # programs in this process)
+    assert tiny_tuner.traces <= 1
+    assert sum(key[0] == "step" for key in tiny_tuner._compiled) == 1
     assert res.steps_done == 4 and res.stopped == "finished"
     assert res.history.train_cost[-1] < res.history.train_cost[0]
     assert res.best_val_cost == min(res.history.val_cost)
@@ -231,7 +234,7 @@ def test_restarts_keep_the_best_start_on_validation(tiny_tuner):
     res = tune(TINY, tuner=tiny_tuner)
     J, _ = tiny_tuner.evaluate(state.z, tiny_tuner.val)
     assert res.best_val_cost <= float(np.min(np.asarray(J))) + 1e-12
-    assert tiny_tuner.traces == 1
+    assert tiny_tuner.traces <= 1
 
 
 @pytest.mark.parametrize(
@@ -262,3 +265,28 @@ def test_objective_rejects_negative_weights_and_unknown_aggregation():
     with pytest.raises(ValueError, match="unknown aggregate"):
         Objective(aggregate="median")
     assert math.isfinite(Objective(aggregate="cvar", alpha=0.5).alpha)
+
+
+def test_tuners_differing_only_in_the_loops_settings_share_their_programs():
+    """A second tuner whose settings differ only where no program reads them (steps,
+    method, budget, ...) reuses the first one's compiled programs: the same executable, and
+    so the same numbers; one that differs in a setting the programs read compiles its own."""
+    from tuning.tuner import _PROGRAMS, NOT_IN_PROGRAMS, program_settings
+
+    cfg = dataclasses.replace(TINY, lr=3.0, restarts=1)  # the revert tests' programs
+    first = Tuner(cfg)
+    J1, _ = first.evaluate(first.init_state().z, first.val)
+    n = len(_PROGRAMS)
+    other = dataclasses.replace(cfg, steps=7, method="lbfgs", val_every=3, budget=5.0)
+    assert program_settings(other) == program_settings(cfg)
+    second = Tuner(other)
+    J2, _ = second.evaluate(second.init_state().z, second.val)
+    assert len(_PROGRAMS) == n and second.compile_s == 0.0
+    np.testing.assert_array_equal(np.asarray(J1), np.asarray(J2))
+    # a setting the programs read: another program
+    third = Tuner(dataclasses.replace(cfg, epsilon=0.02))
+    third.evaluate(third.init_state().z, third.val)
+    assert third.compile_s > 0
+    # every setting left out is one of the configuration's, and T is not among them
+    names = {f.name for f in dataclasses.fields(TuneConfig)}
+    assert set(NOT_IN_PROGRAMS) <= names and "T" not in NOT_IN_PROGRAMS

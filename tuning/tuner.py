@@ -143,7 +143,10 @@ def batch_parts(theta: jax.Array, scenarios, cfg: TuneConfig) -> ScenarioCost:
     With several local devices (and a batch that divides evenly) each device simulates its
     share (``shard_map``): the partitioner, left to itself, runs the reverse-mode scan of a
     sharded batch about 45 times slower than one device (measured on the 2-core CPU)."""
-    sharding = batch_sharding(scenarios.x0.shape[0])
+    return _parts_on(theta, scenarios, cfg, batch_sharding(scenarios.x0.shape[0]))
+
+
+def _parts_on(theta: jax.Array, scenarios, cfg: TuneConfig, sharding) -> ScenarioCost:
     if sharding is None:
         return _local_parts(theta, scenarios, cfg)
     from jax.sharding import PartitionSpec as P
@@ -179,11 +182,16 @@ def _local_parts(theta: jax.Array, scenarios, cfg: TuneConfig) -> ScenarioCost:
     return jax.vmap(one)(scenarios)
 
 
-#: :func:`batch_parts` traced once per configuration and argument shapes: a tuning run's
-#: value, gradient, L-BFGS line search and evaluations reuse one trace of the simulation
-#: instead of re-tracing it in Python for each (the L-BFGS step's tracing: 12 s -> 1.5 s on
-#: the 2-core CPU). XLA inlines it, so the compiled programs are those of the unwrapped code.
-_batch_parts_once = jax.jit(batch_parts, static_argnums=2)
+#: :func:`batch_parts` traced once per configuration, device layout and argument shapes: a
+#: tuning run's value, gradient, L-BFGS line search and evaluations reuse one trace of the
+#: simulation instead of re-tracing it in Python for each (the L-BFGS step's tracing:
+#: 12 s -> 1.5 s on the 2-core CPU). XLA inlines it: the compiled programs are those of the
+#: unwrapped code.
+_parts_once = jax.jit(_parts_on, static_argnums=(2, 3))
+
+
+def _batch_parts_once(theta: jax.Array, scenarios, cfg: TuneConfig) -> ScenarioCost:
+    return _parts_once(theta, scenarios, cfg, batch_sharding(scenarios.x0.shape[0]))
 
 
 def _over_starts(f: Callable, z, opt_state, *shared):
@@ -295,6 +303,31 @@ def _place(tree, sharding):
     return tree if sharding is None else jax.device_put(tree, sharding)
 
 
+#: Settings of :class:`TuneConfig` that no compiled program of a :class:`Tuner` reads: the
+#: loop's (steps, budget, validation, reverts), the methods' (CMA-ES, warm start, hybrid),
+#: and the learning-rate schedule, which each step passes in as an argument.
+NOT_IN_PROGRAMS = (
+    "steps", "val_every", "patience", "revert", "budget", "method", "popsize", "sigma0",
+    "warm_T", "warm_fraction", "hybrid_split", "hybrid_knots", "restarts", "restart_scale",
+    "schedule",
+)  # fmt: skip
+_DEFAULTS = {f.name: f.default for f in dataclasses.fields(TuneConfig)}
+
+
+def program_settings(cfg: TuneConfig) -> TuneConfig:
+    """``cfg`` with the settings in :data:`NOT_IN_PROGRAMS` at their defaults: what a
+    :class:`Tuner` builds its programs from, so that configurations that differ only there
+    share the compiled programs (the start, ``init``, is kept: it is checked against the
+    bounds)."""
+    return dataclasses.replace(cfg, **{k: _DEFAULTS[k] for k in NOT_IN_PROGRAMS})
+
+
+#: Compiled programs of every :class:`Tuner` in this process, by settings, dtype, device
+#: layout, program and argument shapes (the oldest dropped beyond ``_PROGRAMS_KEPT``).
+_PROGRAMS: dict = {}
+_PROGRAMS_KEPT = 64
+
+
 class Tuner:
     """The compiled pieces of one tuning configuration.
 
@@ -310,12 +343,17 @@ class Tuner:
         # process asked XLA for them), so that one step uses every core.
         self.sharding = batch_sharding(cfg.n_train)
         self.train = _place(self.train, self.sharding)
-        self.val = _place(self.val, batch_sharding(cfg.n_val))
+        self.val_sharding = batch_sharding(cfg.n_val)
+        self.val = _place(self.val, self.val_sharding)
         self.traces = 0  # how often the gradient step was traced (compiled)
         self.compile_s = 0.0
         self._compiled: dict = {}
+        # The programs are built from the settings they read and nothing else, so a second
+        # tuner that differs in others (steps, method, budget) reuses them.
+        cfg = program_settings(cfg)
         vg = value_and_grad(cfg)
         loss = make_loss(cfg)
+        opt = make_optimizer(cfg)
         minibatch_key = jax.random.key(cfg.seeds["minibatch"])
 
         def draw(unit):
@@ -332,7 +370,7 @@ class Tuner:
         def one_start(z, opt_state, scenarios, lr):
             (J, parts), g = vg(z, scenarios)
             finite = jnp.isfinite(J) & jnp.all(jnp.isfinite(g))
-            updates, new_opt = self.opt.update(g, _with_lr(opt_state, lr), z)
+            updates, new_opt = opt.update(g, _with_lr(opt_state, lr), z)
             new_z = optax.apply_updates(z, updates)
             keep = lambda a, b: jnp.where(finite, a, b)  # noqa: E731
             return keep(new_z, z), jax.tree.map(keep, new_opt, opt_state), J, finite
@@ -383,9 +421,15 @@ class Tuner:
         key = (name, jax.tree.structure(args), leaves)
         fn = self._compiled.get(key)
         if fn is None:
-            t0 = time.perf_counter()
-            fn = self._jitted[name].lower(*args).compile()
-            self.compile_s += time.perf_counter() - t0
+            shared = (program_settings(self.cfg), self.dtype, self.sharding, self.val_sharding)
+            fn = _PROGRAMS.get(shared + key)
+            if fn is None:
+                t0 = time.perf_counter()
+                fn = self._jitted[name].lower(*args).compile()
+                self.compile_s += time.perf_counter() - t0
+                _PROGRAMS[shared + key] = fn
+                while len(_PROGRAMS) > _PROGRAMS_KEPT:
+                    _PROGRAMS.pop(next(iter(_PROGRAMS)))
             self._compiled[key] = fn
         return fn
 
