@@ -15,17 +15,21 @@ os.environ.setdefault("BSMC_CACHE_DIR", "off")
 # the xdist workers take whole modules (`--dist loadfile`) in collection order, so starting
 # with the longest keeps one worker from running a long module alone at the end.
 _MODULE_SECONDS = {
-    "test_schedule.py": 176,
-    "test_tuning.py": 91,
-    "test_host_devices.py": 90,
-    "test_systems_cli.py": 87,
-    "test_tune_cli.py": 86,
-    "test_newcomer.py": 79,
-    "test_docs.py": 73,
-    "test_generated_laws.py": 69,
-    "test_systems.py": 48,
-    "test_cli.py": 40,
-    "test_batch.py": 35,
+    "test_schedule.py": 160,
+    "test_systems.py": 107,
+    "test_generated_laws.py": 97,
+    "test_tuning.py": 92,
+    "test_host_devices.py": 88,
+    "test_docs.py": 86,
+    "test_systems_cli.py": 81,
+    "test_newcomer.py": 80,
+    "test_simulate.py": 50,
+    "test_tune_cli.py": 50,
+    "test_baselines.py": 50,
+    "test_controller.py": 44,
+    "test_batch.py": 42,
+    "test_cli.py": 30,
+    "test_processes.py": 29,
 }
 
 

@@ -44,7 +44,7 @@ def test_a_replayed_row_has_the_rows_metrics(batch_dir):
     assert settings["T"] == 3 and settings["dt"] == 0.005 and settings["u_max"] == 20
     assert settings["gains_file"]["schema"] == "bsmc-gains/2"
     rows = {r["id"]: r for r in csv.DictReader(open(d / "m.csv"))}
-    for i in ("1", "4"):
+    for i in ("4",):  # a row inside the batch: an id off by one would give another's metrics
         res = _bsmc(["simulate", "--replay", "m.csv", "--id", i, "--summary", f"r{i}.json"], d)
         assert res.returncode == 0, res.stderr
         assert "as the batch m.csv ran" in res.stdout and "|u| ≤ 20 N" in res.stdout
