@@ -350,7 +350,7 @@ class Tuner:
         self._compiled: dict = {}
         # The programs are built from the settings they read and nothing else, so a second
         # tuner that differs in others (steps, method, budget) reuses them.
-        cfg = program_settings(cfg)
+        cfg = self._program_cfg = program_settings(cfg)
         vg = value_and_grad(cfg)
         loss = make_loss(cfg)
         opt = make_optimizer(cfg)
@@ -421,7 +421,7 @@ class Tuner:
         key = (name, jax.tree.structure(args), leaves)
         fn = self._compiled.get(key)
         if fn is None:
-            shared = (program_settings(self.cfg), self.dtype, self.sharding, self.val_sharding)
+            shared = (self._program_cfg, self.dtype, self.sharding, self.val_sharding)
             fn = _PROGRAMS.get(shared + key)
             if fn is None:
                 t0 = time.perf_counter()
