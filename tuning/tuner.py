@@ -337,7 +337,6 @@ class Tuner:
     def __init__(self, cfg: TuneConfig, dtype=jnp.float64):
         self.cfg = cfg
         self.dtype = jnp.dtype(dtype)
-        self.opt = make_optimizer(cfg)
         self.train, self.val = scenario_batches(cfg, self.dtype)
         # Spread the scenarios over the local devices (on a CPU: one per core, when the
         # process asked XLA for them), so that one step uses every core.
@@ -353,7 +352,7 @@ class Tuner:
         cfg = self._program_cfg = program_settings(cfg)
         vg = value_and_grad(cfg)
         loss = make_loss(cfg)
-        opt = make_optimizer(cfg)
+        opt = self.opt = make_optimizer(cfg)  # the learning rate and optimizer are kept
         minibatch_key = jax.random.key(cfg.seeds["minibatch"])
 
         def draw(unit):
