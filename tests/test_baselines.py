@@ -7,7 +7,6 @@ import numpy as np
 import pytest
 
 from bsmc_jax import (
-    BSMC,
     LQR,
     SMC,
     CartPole,
@@ -90,8 +89,10 @@ def test_baselines_stabilise_the_nominal_plant_from_0_2(ctrl):
 
 @pytest.mark.slow
 def test_every_controller_runs_through_simulate_batch_and_the_metrics():
+    """The baselines as BSMC runs there (BSMC's own check, on more metrics:
+    tests/test_batch.py::test_streaming_metrics_equal_stored_trajectory_metrics)."""
     scen = sample_scenarios(jax.random.key(3), 4)
-    for ctrl in (BSMC(), LQR(), SMC()):
+    for ctrl in (LQR(), SMC()):
         res = simulate_batch(ctrl, scen, T=4.0, dt=1e-2, chunk=4)
         assert res.diverged.shape == (4,)
         # Streamed metrics equal the metrics of the stored single runs.

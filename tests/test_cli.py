@@ -206,20 +206,6 @@ def test_batch_writes_rows_summary_and_histograms(batch_run, tmp):
     assert "scenario-steps/s" in batch_run.stdout
 
 
-def test_replay_reproduces_a_batch_row(batch_run, tmp):
-    import csv
-
-    rows = list(csv.DictReader((tmp / "m.csv").open()))
-    row = rows[7]
-    out = _run(["simulate", "--replay", "m.csv", "--id", "7", "--T", "6", "--dt", "0.02"], tmp)
-    assert out.returncode == 0, out.stderr
-    line = next(r for r in out.stdout.splitlines() if r.startswith("Peak overshoot"))
-    printed = [float(v) for v in line.split()[-2:]]
-    np.testing.assert_allclose(
-        printed, [float(row["pendulum.overshoot"]), float(row["cart.overshoot"])], rtol=1e-3
-    )
-
-
 BAD_BATCH = [
     (["--n", "0"], "--n"),
     (["--chunk", "0"], "--chunk"),

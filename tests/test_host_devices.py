@@ -162,7 +162,10 @@ def test_tuner_sharded_over_two_devices_equals_one():
         jax.config.update("jax_enable_x64", True)
         import tuning.tuner as tt
         assert len(jax.devices()) == 2, jax.devices()
-        cfg = tt.TuneConfig(n_train=4, n_val=4, T=1.0, dt=0.01, steps=2, val_every=1)
+        # constant gains, gradient steps: a sharded step and evaluation, and no CMA-ES
+        # population program (the same sharding code; 30 % less to compile, twice)
+        cfg = tt.TuneConfig(n_train=4, n_val=4, T=1.0, dt=0.01, steps=2, val_every=1,
+                            knots=1, method="gradient")
         sharded = tt.tune(cfg)
         t = tt.Tuner(cfg)
         assert t.sharding is not None and len(t.train.x0.sharding.device_set) == 2
@@ -183,9 +186,11 @@ def test_tuner_sharded_over_two_devices_equals_one():
 
 
 @pytest.mark.slow
-def test_the_tuning_steps_loops_compile_as_one_function():
+def test_the_tuning_loops_compile_as_one_function():
     # A matrix product inside the loop (as the schedule's interpolation once was) keeps XLA
-    # from compiling the loop as one function and made the 16-knot step 1.6x slower.
+    # from compiling the loop as one function and made the 16-knot step 1.6x slower. The
+    # interpolation is in the simulation's loop, which the evaluation compiles alone (the
+    # step also compiles its reverse pass: three times the compilation for the same loop).
     code = textwrap.dedent(
         """
         from bsmc_jax.cli.common import configure_cpu_loops
@@ -195,9 +200,8 @@ def test_the_tuning_steps_loops_compile_as_one_function():
         from tuning.tuner import TuneConfig, Tuner
         cfg = TuneConfig(knots=16, n_train=4, n_val=4, T=0.1, dt=0.01)
         tuner = Tuner(cfg)
-        lr = tuner.place(jnp.asarray(cfg.lr, jnp.float64))
-        args = (tuner.init_state(), tuner.train, lr)
-        print(tuner._jitted["step"].lower(*args).compile().as_text().count("xla_cpu_small_call"))
+        args = (tuner.place(tuner.init_state().z), tuner.train)
+        print(tuner._jitted["evaluate"].lower(*args).compile().as_text().count("xla_cpu_small_call"))
         """
     )
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"} | {"BSMC_CPU_LOOPS": "1"}

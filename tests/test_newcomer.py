@@ -30,24 +30,26 @@ def _bsmc(args, cwd, **kw):
 @pytest.fixture(scope="module")
 def batch_dir(tmp_path_factory):
     d = tmp_path_factory.mktemp("batch")
+    out, summary = str(d / "m.csv"), str(d / "s.json")
     args = ["batch", "--n", "6", "--T", "3", "--dt", "0.005", "--u-max", "20", "--seed", "3",
-            "--mode", "sampled", "--out", "m.csv", "--summary", "s.json"]  # fmt: skip
-    res = _bsmc(args, d)
-    assert res.returncode == 0, res.stderr
+            "--mode", "sampled", "--out", out, "--summary", summary]  # fmt: skip
+    assert main(args) == 0
     return d
 
 
 @pytest.mark.slow
-def test_a_replayed_row_has_the_rows_metrics(batch_dir):
+def test_a_replayed_row_has_the_rows_metrics(batch_dir, capsys, monkeypatch):
     d = batch_dir
+    monkeypatch.chdir(d)
     settings = json.loads((d / "m.settings.json").read_text())
     assert settings["T"] == 3 and settings["dt"] == 0.005 and settings["u_max"] == 20
     assert settings["gains_file"]["schema"] == "bsmc-gains/2"
     rows = {r["id"]: r for r in csv.DictReader(open(d / "m.csv"))}
+    capsys.readouterr()
     for i in ("4",):  # a row inside the batch: an id off by one would give another's metrics
-        res = _bsmc(["simulate", "--replay", "m.csv", "--id", i, "--summary", f"r{i}.json"], d)
-        assert res.returncode == 0, res.stderr
-        assert "as the batch m.csv ran" in res.stdout and "|u| ≤ 20 N" in res.stdout
+        assert main(["simulate", "--replay", "m.csv", "--id", i, "--summary", f"r{i}.json"]) == 0
+        printed = capsys.readouterr().out
+        assert "as the batch m.csv ran" in printed and "|u| ≤ 20 N" in printed
         got = json.loads((d / f"r{i}.json").read_text())["metrics"]
         compared = 0
         for k, v in got.items():
@@ -186,17 +188,17 @@ def test_a_disturbance_past_the_horizon_is_warned_about(tmp_path, capsys, monkey
     assert "none is simulated" in capsys.readouterr().err
 
 
-def test_progress_without_a_terminal_is_whole_lines(tmp_path):
-    res = subprocess.run(
-        [sys.executable, "-m", "bsmc_jax", "batch", "--n", "4", "--chunk", "2", "--T", "0.5",
-         "--dt", "0.005"],
-        capture_output=True, text=True, cwd=tmp_path,
-        env=dict(ENV, BSMC_PROGRESS_EVERY="0", BSMC_HOST_DEVICES="1"), timeout=300,
-    )  # fmt: skip
-    assert res.returncode == 0, res.stderr
-    lines = [ln for ln in res.stderr.splitlines() if "scenarios," in ln]
+def test_progress_without_a_terminal_is_whole_lines(tmp_path, capsys, monkeypatch):
+    # (in this process: the captured stderr is no terminal; chunks of 2 scenarios, as the
+    # batch of the test above compiled)
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("BSMC_PROGRESS_EVERY", "0")
+    monkeypatch.delenv("BSMC_PROGRESS", raising=False)
+    assert main(["batch", "--n", "4", "--chunk", "2", "--T", "0.5", "--dt", "0.005"]) == 0
+    err = capsys.readouterr().err
+    lines = [ln for ln in err.splitlines() if "scenarios," in ln]
     assert [ln.split("]")[1].split(",")[0].strip() for ln in lines] == [
         "2/4 scenarios",
         "4/4 scenarios",
     ]
-    assert "\r" not in res.stderr
+    assert "\r" not in err

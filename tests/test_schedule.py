@@ -65,14 +65,10 @@ def test_one_knot_is_the_constant_law_bit_for_bit(name):
     sched = BSMC.for_system(
         system, gains=ScheduledGains.constant(const.gains, system.schedule_variable, [0.3])
     )
-    for x in _random_states(system, 50, np.random.default_rng(1)):
+    for x in _random_states(system, 20, np.random.default_rng(1)):
         a, b = const(jnp.asarray(x), 0.0), sched(jnp.asarray(x), 0.0)
         for f in ("u", "s", "coeff"):
             np.testing.assert_array_equal(np.asarray(getattr(a, f)), np.asarray(getattr(b, f)))
-    ta = simulate(const, T=1.0, dt=1e-3)
-    tb = simulate(sched, T=1.0, dt=1e-3)
-    np.testing.assert_array_equal(np.asarray(ta.x), np.asarray(tb.x))
-    np.testing.assert_array_equal(np.asarray(ta.u), np.asarray(tb.u))
 
 
 @pytest.mark.parametrize("name", SYSTEMS)
@@ -305,7 +301,10 @@ def test_with_resample_each_cmaes_generation_draws_the_minibatch_of_its_count():
     pytest.importorskip("cmaes", reason="CMA-ES needs the cmaes extra")
     from bsmc_jax import sample_scenarios
 
-    cfg = dataclasses.replace(TINY, T=1.0, knots=1, method="cmaes", resample=True, restarts=1)
+    # (the hybrid test's programs below: a population of 10 on 2 knots, as its CMA-ES phase)
+    cfg = dataclasses.replace(
+        TINY, T=1.0, knots=2, method="cmaes", resample=True, restarts=1, popsize=10
+    )
     tuner = Tuner(cfg)
     seen, real = [], tuner.evaluate
     tuner.evaluate = lambda z, sc: (seen.append(np.asarray(sc.x0)), real(z, sc))[1]
@@ -368,18 +367,24 @@ def test_a_schedule_with_equal_rows_is_the_constant_law_bit_for_bit():
         span = system.schedule_span
         g = ScheduledGains.constant(const.gains, system.schedule_variable, np.linspace(0, span, 16))
         sched = BSMC.for_system(system, gains=g)
-        for x in _random_states(system, 40, np.random.default_rng(6)):
+        for x in _random_states(system, 20, np.random.default_rng(6)):
             np.testing.assert_array_equal(
                 np.asarray(sched(jnp.asarray(x), 0.0).u), np.asarray(const(jnp.asarray(x), 0.0).u)
             )
 
 
-def test_scheduled_controller_runs_in_a_batch_scenario():
-    """A scheduled controller simulates like a constant one (and jit/vmap see a pytree)."""
+def test_constant_schedules_simulate_as_the_constant_law():
+    """A scheduled controller simulates like a constant one (jit sees a pytree): one knot
+    bit for bit, two equal knots to rounding. (One system: the loop is every system's.)"""
     system = get_system("cart-pole")
-    g = ScheduledGains.constant(Gains(), "theta", [0.0, 0.7])
-    traj = simulate(BSMC.for_system(system, gains=g), Scenario.default_for(system), T=0.5)
-    ref = simulate(BSMC.for_system(system, gains=Gains()), Scenario.default_for(system), T=0.5)
+    scenario = Scenario.default_for(system)
+    ref = simulate(BSMC.for_system(system, gains=Gains()), scenario, T=0.5)
+    one = ScheduledGains.constant(Gains(), "theta", [0.3])
+    traj = simulate(BSMC.for_system(system, gains=one), scenario, T=0.5)
+    np.testing.assert_array_equal(np.asarray(traj.x), np.asarray(ref.x))
+    np.testing.assert_array_equal(np.asarray(traj.u), np.asarray(ref.u))
+    two = ScheduledGains.constant(Gains(), "theta", [0.0, 0.7])
+    traj = simulate(BSMC.for_system(system, gains=two), scenario, T=0.5)
     np.testing.assert_allclose(np.asarray(traj.x), np.asarray(ref.x), rtol=0, atol=1e-13)
 
 

@@ -297,11 +297,12 @@ def test_continuous_mode_matches_scipy_dop853(name):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", ["crane", "tora"])
-@pytest.mark.parametrize("variant", ["paper", "exact"])
+@pytest.mark.parametrize("name, variant", [("crane", "paper"), ("tora", "exact")])
 def test_gain_gradient_matches_central_differences(name, variant):
     """Reverse-mode gradient of a trajectory cost with respect to all eight gains against
-    extrapolated central finite differences, float64, relative 1e-5."""
+    extrapolated central finite differences, float64, relative 1e-5. (One variant per
+    system; the cart-pendulum's two: tests/test_gradients.py. The other variants' law
+    gradients equal the reference law's: tests/test_generated_laws.py.)"""
     system = SYSTEMS[name]()
     scen = Scenario.default_for(system)
     T, DT = 2.0, 1e-2
