@@ -9,6 +9,11 @@ jax.config.update("jax_enable_x64", True)
 # In-process CLI calls (bsmc_jax._cli.main) must not write JAX's compilation cache into the
 # user's home; subprocess tests set their own folder.
 os.environ.setdefault("BSMC_CACHE_DIR", "off")
+# One device per test process: an in-process CLI call would otherwise ask XLA for one per
+# core when it happens to be the first to start JAX's backend, and the rest of that worker
+# would run (and compile) sharded programs. Subprocesses inherit it; the tests of the
+# device count and of sharding set their own (tests/test_host_devices.py).
+os.environ.setdefault("BSMC_HOST_DEVICES", "1")
 
 
 # The longest modules first (seconds on the 2-core development machine, summed per module):

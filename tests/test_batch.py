@@ -1,11 +1,8 @@
-"""Batches: sampler, streaming metrics, vmap vs single runs, sharding, divergence."""
+"""Batches: sampler, streaming metrics, vmap vs single runs, divergence (sharded over host
+devices = one device: tests/test_host_devices.py)."""
 
 import dataclasses
 import json
-import os
-import subprocess
-import sys
-import textwrap
 
 import jax
 import jax.numpy as jnp
@@ -122,31 +119,6 @@ def test_unstable_scenarios_are_reported_and_statistics_stay_finite(scenarios):
     assert "NaN" not in text
     st = s["metrics"]["pendulum.settling_time"]
     assert st["count"] == 3 and np.isfinite(st["mean"])
-
-
-@pytest.mark.slow
-def test_sharded_equals_unsharded(tmp_path):
-    """Four forced host devices in a subprocess: the sharded batch equals the one-device run."""
-    code = textwrap.dedent(
-        """
-        import jax, numpy as np
-        jax.config.update("jax_enable_x64", True)
-        from bsmc_jax import BSMC, ScenarioRanges, sample_scenarios, simulate_batch
-        assert len(jax.devices()) == 4, jax.devices()
-        sc = sample_scenarios(jax.random.key(1), 10, ScenarioRanges(t_on=(2.0, 3.0)))
-        a = simulate_batch(BSMC(), sc, T=4.0, dt=0.02)
-        b = simulate_batch(BSMC(), sc, T=4.0, dt=0.02, devices=jax.devices()[:1])
-        for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
-            np.testing.assert_allclose(x, y, rtol=1e-12, atol=1e-14)
-        print("ok", len(jax.tree.leaves(a)))
-        """
-    )
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4")
-    out = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=600
-    )
-    assert out.returncode == 0, out.stderr[-3000:]
-    assert out.stdout.startswith("ok")
 
 
 @pytest.mark.parametrize(

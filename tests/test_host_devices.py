@@ -24,8 +24,11 @@ FLAG = "--xla_force_host_platform_device_count"
 
 
 def test_count_follows_the_cores_unless_set(monkeypatch):
-    monkeypatch.delenv("XLA_FLAGS", raising=False)
-    monkeypatch.delenv("BSMC_HOST_DEVICES", raising=False)
+    # (set before deleted, so that monkeypatch restores them as they were even when unset:
+    # a deleted unset variable is not recorded, and the flag set below would outlive the test)
+    for name in ("XLA_FLAGS", "BSMC_HOST_DEVICES"):
+        monkeypatch.setenv(name, "")
+        monkeypatch.delenv(name)
     cores = len(os.sched_getaffinity(0))
     got = configure_host_devices()
     if cores > 1:
@@ -110,17 +113,21 @@ def _assert_same_metrics(got: dict, want: dict) -> None:
                 assert got["metrics"][key][k] == pytest.approx(v, rel=1e-12, abs=1e-15), key
 
 
-def _batch(tmp_path, name, devices, loops=False):
+def _batch(tmp_path, name, devices=None, loops=False):
+    """``bsmc batch`` on ``devices`` host devices in a subprocess, or (``None``) in this
+    process, which has one device."""
+    out, summary = tmp_path / f"{name}.csv", tmp_path / f"{name}.json"
+    args = ["batch", "--n", "7", "--T", "1", "--dt", "0.01", "--chunk", "4",
+            "--out", str(out), "--summary", str(summary)]  # fmt: skip
+    if devices is None:
+        assert main(args) == 0
+        return out.read_text(), json.loads(summary.read_text())
     env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "BSMC_CPU_LOOPS")}
     env |= {"BSMC_HOST_DEVICES": str(devices), "BSMC_CACHE_DIR": "off"}
     if loops:
         env["BSMC_CPU_LOOPS"] = "1"
-    out, summary = tmp_path / f"{name}.csv", tmp_path / f"{name}.json"
-    res = subprocess.run(
-        [sys.executable, "-m", "bsmc_jax", "batch", "--n", "7", "--T", "1", "--dt", "0.01",
-         "--chunk", "4", "--out", str(out), "--summary", str(summary)],  # fmt: skip
-        capture_output=True, text=True, env=env, timeout=300,
-    )  # fmt: skip
+    res = subprocess.run([sys.executable, "-m", "bsmc_jax", *args], capture_output=True,
+                         text=True, env=env, timeout=300)  # fmt: skip
     assert res.returncode == 0, res.stderr
     return out.read_text(), json.loads(summary.read_text())
 
@@ -128,7 +135,7 @@ def _batch(tmp_path, name, devices, loops=False):
 @pytest.mark.slow
 def test_cli_batch_on_two_host_devices_or_with_each_loop_one_function_equals_one(tmp_path):
     csv2, s2 = _batch(tmp_path, "two", 2)
-    csv1, s1 = _batch(tmp_path, "one", 1)
+    csv1, s1 = _batch(tmp_path, "one")  # this process: one device
     assert len(s2["settings"]["devices"]) == 2 and len(s1["settings"]["devices"]) == 1
     assert csv2 == csv1  # written to 10 significant digits
     # The two programs are compiled for other per-device shapes, so the last bits may differ.

@@ -42,12 +42,12 @@ def _rows(path):
 
 @pytest.mark.slow
 def test_two_processes_write_what_one_process_writes(tmp_path):
+    from bsmc_jax.cli import main
+
     env = _env(tmp_path)
     one = tmp_path / "one"
     one.mkdir()
-    single = _bsmc([*ARGS, "--out", "m.csv"], one, env)
-    out, err = single.communicate(timeout=300)
-    assert single.returncode == 0, err
+    assert main([*ARGS, "--out", str(one / "m.csv")]) == 0  # one process: this one
     port = _free_port()
     dirs = [tmp_path / f"p{i}" for i in range(2)]
     procs = []

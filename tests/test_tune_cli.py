@@ -3,9 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 
 import pytest
 
@@ -29,30 +26,15 @@ TINY = [
 ]
 
 
-def _run(args, cwd):
-    env = dict(os.environ, BSMC_CACHE_DIR="off", MPLBACKEND="Agg")
-    return subprocess.run(
-        [sys.executable, "-m", "bsmc_jax", *args],
-        capture_output=True,
-        text=True,
-        env=env,
-        cwd=cwd,
-        timeout=600,
-    )
-
-
-@pytest.fixture(scope="module")
-def tuned_scheduled(tmp_path_factory):
-    d = tmp_path_factory.mktemp("tune_scheduled")
-    args = [*TINY, "--knots", "3", "--out", "g.json", "--plot", "curve.png", "--seed", "5"]
-    return d, _run(["tune", *args], d)
-
-
-def test_tune_writes_a_gains_file_whose_metrics_bsmc_batch_reproduces(tuned_scheduled):
-    """The default method on a schedule, as a user runs it (a subprocess); constant gains
-    through the CLI: ``tests/test_systems_cli.py::test_batch_and_tune_round_trip[crane]``."""
-    d, res = tuned_scheduled
-    assert res.returncode == 0, res.stderr
+def test_tune_writes_a_gains_file_whose_metrics_bsmc_batch_reproduces(tmp_path, capsys):
+    """The default method on a schedule; constant gains through the CLI:
+    ``tests/test_systems_cli.py::test_batch_and_tune_round_trip[crane]``. (In this process:
+    ``bsmc batch`` below then runs the program that computed the file's metrics.)"""
+    d = tmp_path
+    args = [*TINY, "--knots", "3", "--out", str(d / "g.json"), "--plot", str(d / "curve.png"),
+            "--seed", "5"]  # fmt: skip
+    assert main(["tune", *args]) == 0
+    res = capsys.readouterr()
     doc = json.loads((d / "g.json").read_text())
     assert doc["schema"] == "bsmc-gains/2" and doc["system"] == "cart-pole"
     assert set(doc["metrics"]) == {"initial", "train", "validation"}
@@ -66,15 +48,15 @@ def test_tune_writes_a_gains_file_whose_metrics_bsmc_batch_reproduces(tuned_sche
     g = doc["gains"]
     assert g["variable"] == "theta" and g["knots"] == pytest.approx([0.0, 0.35, 0.7])
     assert len(g["eta"]) == len(g["gamma"]) == 3 and prov["knots"] == 3
-    assert "tuned schedule (|theta| [rad]" in res.stdout
+    assert "tuned schedule (|theta| [rad]" in res.out
     # the default method, and why it is the default
-    assert "method: hybrid" in res.stdout and "the default" in res.stdout
-    assert "validation batch" in res.stdout and "initial" in res.stdout
+    assert "method: hybrid" in res.out and "the default" in res.out
+    assert "validation batch" in res.out and "initial" in res.out
     # Never worse than the start on validation: a run that did not beat it writes the start.
     m = doc["metrics"]
     assert m["validation"]["objective"] <= m["initial"]["validation"]["objective"]
     if prov["kept_initial_gains"]:
-        assert "wrote the initial gains" in res.stdout
+        assert "wrote the initial gains" in res.out
         assert prov["initial_gains"]["eta"] == doc["gains"]["eta"]
     assert (d / "curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     # Re-simulate the written gains on the recorded validation scenarios with bsmc batch.

@@ -199,7 +199,11 @@ def simulate_batch(
     check_scenario(plant, scenarios, limits)
     scenarios = jax.tree.map(np.asarray, scenarios)
     features = scenario_features(scenarios)
-    bands = None if bands is None else tuple(float(b) for b in bands)
+    # The outputs' own bands made explicit: a call with the default and one naming them
+    # (as the tuner's metrics do) run one compiled program.
+    bands = tuple(
+        float(b) for b in (tuple(o.band for o in plant.outputs) if bands is None else bands)
+    )
     devices = list(jax.local_devices() if devices is None else devices)
     n_dev = len(devices)
     chunk = chunk_size(B, n_dev, chunk)
