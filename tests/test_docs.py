@@ -6,6 +6,7 @@ from __future__ import annotations
 import inspect
 import os
 import re
+import runpy
 import subprocess
 import sys
 from pathlib import Path
@@ -48,15 +49,14 @@ EXAMPLES = sorted((ROOT / "examples").glob("*.py"))
 
 @pytest.mark.slow
 @pytest.mark.parametrize("script", EXAMPLES, ids=[p.stem for p in EXAMPLES])
-def test_the_examples_run(script, tmp_path):
+def test_the_examples_run(script, tmp_path, monkeypatch, capsys):
+    # Run as ``python examples/NAME.py`` runs them, in this process (which already runs
+    # float64, as each example asks): a fresh interpreter per example only added start-up.
     args = [str(tmp_path / "gains.json")] if script.stem == "tune_gains" else []
-    res = subprocess.run(
-        [sys.executable, str(script), *args],
-        capture_output=True, text=True, cwd=tmp_path, timeout=600,
-        env=dict(os.environ, PYTHONPATH=str(ROOT), BSMC_CACHE_DIR="off", MPLBACKEND="Agg"),
-    )  # fmt: skip
-    assert res.returncode == 0, res.stderr
-    assert res.stdout.strip()
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(sys, "argv", [str(script), *args])
+    runpy.run_path(str(script), run_name="__main__")
+    assert capsys.readouterr().out.strip()
 
 
 def test_readme_and_docs_links_resolve_and_cite_only_the_projects_documents():

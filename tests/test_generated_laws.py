@@ -64,7 +64,12 @@ def test_generated_law_equals_the_ad_law_in_value_and_gradient(name, variant):
             return out.u, (out.s, out.coeff)
 
         vg = jax.value_and_grad(u, argnums=(0, 1), has_aux=True)
-        return jax.jit(jax.vmap(vg, in_axes=(None, 0)))(theta0, X)
+        lowered = jax.jit(jax.vmap(vg, in_axes=(None, 0))).lower(theta0, X)
+        # The reference compiled by XLA's older CPU emitters: 2.5x faster to compile (4.7 s
+        # against 1.9 s for the AD law's program, measured), and a reference need not be
+        # fast; the generated law is compiled as users run it.
+        options = {"xla_cpu_use_fusion_emitters": False} if law == "ad" else None
+        return lowered.compile(options)(theta0, X)
 
     ((uf, (sf, cf)), (gt_f, gx_f)) = evaluate("auto")
     ((ur, (sr, cr)), (gt_r, gx_r)) = evaluate("ad")

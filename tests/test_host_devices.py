@@ -1,5 +1,6 @@
-"""Every core: the CLI asks XLA for one CPU device per core before JAX starts, the batch and the
-tuner shard their scenarios over them, and the results equal the one-device run."""
+"""Every core: the CLI asks XLA for one CPU device per core before JAX starts, the batch
+shards its scenarios over them, and the results equal the one-device run (the tuner's:
+tests/test_tuning.py::test_tuner_sharded_over_two_devices_equals_one)."""
 
 from __future__ import annotations
 
@@ -159,37 +160,6 @@ def test_cli_batch_on_two_host_devices_or_with_each_loop_one_function_equals_one
                          timeout=300)  # fmt: skip
     assert res.returncode == 0, res.stderr[-3000:]
     assert res.stdout.strip() == "True"
-
-
-@pytest.mark.slow
-def test_tuner_sharded_over_two_devices_equals_one():
-    code = textwrap.dedent(
-        """
-        import jax, numpy as np
-        jax.config.update("jax_enable_x64", True)
-        import tuning.tuner as tt
-        assert len(jax.devices()) == 2, jax.devices()
-        # constant gains, gradient steps: a sharded step and evaluation, and no CMA-ES
-        # population program (the same sharding code; 30 % less to compile, twice)
-        cfg = tt.TuneConfig(n_train=4, n_val=4, T=1.0, dt=0.01, steps=2, val_every=1,
-                            knots=1, method="gradient")
-        sharded = tt.tune(cfg)
-        t = tt.Tuner(cfg)
-        assert t.sharding is not None and len(t.train.x0.sharding.device_set) == 2
-        tt.batch_sharding = lambda n: None
-        single = tt.tune(cfg)
-        for a, b in ((sharded.history.train_cost, single.history.train_cost),
-                     (sharded.history.val_cost, single.history.val_cost)):
-            np.testing.assert_allclose(a, b, rtol=1e-12)
-        np.testing.assert_allclose(sharded.gains.eta, single.gains.eta, rtol=1e-10)
-        print("ok")
-        """
-    )
-    env = dict(os.environ, XLA_FLAGS=f"{FLAG}=2")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
-                         timeout=600)  # fmt: skip
-    assert out.returncode == 0, out.stderr[-3000:]
-    assert out.stdout.strip().endswith("ok")
 
 
 @pytest.mark.slow

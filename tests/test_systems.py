@@ -193,7 +193,7 @@ def _demanded_v(name: str, system, xi, z1_star):
     return b * S * jnp.arctanh(jnp.sin(z1_star) / S) - a * xi[0]
 
 
-@pytest.mark.parametrize("name", NAMES)
+@pytest.mark.parametrize("name", ["crane", "tora"])  # the cart-pendulum's: test_controller.py
 @pytest.mark.parametrize("switch", ["tanh", "sat"])
 def test_exact_variant_enforces_every_backstepping_step(name, switch):
     """Along the nominal closed loop (exact variant), with ṡ computed independently as a jvp

@@ -3,7 +3,13 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -23,6 +29,8 @@ from tuning.tuner import (
     tune,
     value_and_grad,
 )
+
+ROOT = Path(__file__).resolve().parent.parent
 
 # A small but complete configuration: 4 + 4 scenarios, 4 s at 10 ms.
 TINY = TuneConfig(n_train=4, n_val=4, T=4.0, dt=0.01, steps=4, val_every=2, lr=0.05, restarts=2)
@@ -112,6 +120,38 @@ def test_step_compiles_once_and_lowers_the_training_cost(tiny_tuner):
     lo, hi = np.array(TINY.bounds.low), np.array(TINY.bounds.high)
     theta = np.concatenate([res.gains.eta, res.gains.gamma])
     assert np.all((theta > lo) & (theta < hi))
+
+
+@pytest.mark.slow
+def test_tuner_sharded_over_two_devices_equals_one(tiny_tuner):
+    """The same run with its scenarios sharded over two host devices (a subprocess, as the
+    device count is fixed when JAX starts) and on this process's one device (the programs
+    the tests above compiled)."""
+    code = textwrap.dedent(
+        """
+        import json, jax, numpy as np
+        jax.config.update("jax_enable_x64", True)
+        import sys; sys.path.insert(0, "tests")
+        from test_tuning import TINY
+        import tuning.tuner as tt
+        assert len(jax.devices()) == 2, jax.devices()
+        t = tt.Tuner(TINY)
+        assert t.sharding is not None and len(t.train.x0.sharding.device_set) == 2
+        r = tt.tune(TINY, tuner=t)
+        print(json.dumps({"train": r.history.train_cost, "val": r.history.val_cost,
+                          "eta": np.asarray(r.gains.eta).tolist()}))
+        """
+    )
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
+                         cwd=ROOT, timeout=600)  # fmt: skip
+    assert out.returncode == 0, out.stderr[-3000:]
+    sharded = json.loads(out.stdout.strip().splitlines()[-1])
+    assert len(jax.devices()) == 1
+    single = tune(TINY, tuner=tiny_tuner)
+    np.testing.assert_allclose(sharded["train"], single.history.train_cost, rtol=1e-12)
+    np.testing.assert_allclose(sharded["val"], single.history.val_cost, rtol=1e-12)
+    np.testing.assert_allclose(sharded["eta"], single.gains.eta, rtol=1e-10)
 
 
 def test_resume_after_interrupt_equals_uninterrupted_run(tiny_tuner, tmp_path):
