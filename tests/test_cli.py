@@ -1,4 +1,5 @@
-"""`bsmc simulate` as a user runs it: a subprocess, its files, its exit status."""
+"""`bsmc simulate` and `bsmc batch` as a user runs them: subprocesses, their files, their exit
+status (most bad input is checked in this process, on the same code path)."""
 
 import json
 import os
@@ -115,45 +116,62 @@ BAD = [
 ]
 
 
-@pytest.fixture(scope="module")
-def bad_results(tmp):
+def _bad_files(tmp):
     doc = GainsFile().to_json()
     doc["gains"]["eta"] = [1.0, 2.0]
     (tmp / "bad.json").write_text(json.dumps(doc))
     (tmp / "garbage.json").write_text("{oops")
-    procs = []
-    for i, (args, _) in enumerate(BAD):
-        out = f"out{i}.csv"
-        extra = [] if "--out" in args else ["--out", out]
-        procs.append(
-            (
-                out,
-                subprocess.Popen(
-                    [sys.executable, "-m", "bsmc_jax", "simulate", *SHORT, *args, *extra],
-                    stdout=subprocess.PIPE,
-                    stderr=subprocess.PIPE,
-                    text=True,
-                    env=_env(tmp),
-                    cwd=tmp,
-                ),
-            )
-        )
-    results = []
-    for out, p in procs:
-        stdout, stderr = p.communicate(timeout=300)
-        results.append((out, p.returncode, stdout, stderr))
-    return results
+    (tmp / "r_minmax.json").write_text(json.dumps({"theta0": [0.5, 0.1]}))
+    (tmp / "r_noise.json").write_text(json.dumps({"noise_theta": [-0.01, 0.0]}))
+    (tmp / "r_pi.json").write_text(json.dumps({"theta0": [-1.6, 0.0]}))
+    (tmp / "r_key.json").write_text(json.dumps({"theta_zero": [0, 0.1]}))
 
 
-@pytest.mark.parametrize("i", range(len(BAD)), ids=[" ".join(a) for a, _ in BAD])
-def test_bad_input_exits_2_with_one_line(bad_results, tmp, i):
-    out_file, rc, _, stderr = bad_results[i]
+def _check_refused(rc, stderr, message, out_file):
     assert "Traceback" not in stderr
     lines = [ln for ln in stderr.splitlines() if ln.strip()]
     assert len(lines) == 1, stderr
-    assert lines[0].startswith("bsmc: error:") and BAD[i][1] in lines[0], lines[0]
+    assert lines[0].startswith("bsmc: error:") and message in lines[0], lines[0]
     assert rc == 2
-    assert not (tmp / out_file).exists()
+    assert not out_file.exists()
+
+
+@pytest.mark.parametrize("i", range(len(BAD)), ids=[" ".join(a) for a, _ in BAD])
+def test_bad_input_exits_2_with_one_line(tmp, i, capsys, monkeypatch):
+    # In this process (the command's code path is the same); as a process: the test below.
+    from bsmc_jax.cli import main
+
+    _bad_files(tmp)
+    monkeypatch.chdir(tmp)
+    args, message = BAD[i]
+    out = f"out{i}.csv"
+    extra = [] if "--out" in args else ["--out", out]
+    rc = main(["simulate", *SHORT, *args, *extra])
+    _check_refused(rc, capsys.readouterr().err, message, tmp / out)
+
+
+def test_bad_input_as_a_process_is_one_line_and_status_2(tmp):
+    """What a shell sees: the status and one line on stderr, for a refused option and a
+    refused file of each command, the processes run side by side."""
+    _bad_files(tmp)
+    cases = [("simulate", ["--dt", "0"], "dt must be > 0"),
+             ("simulate", ["--gains", "garbage.json"], "invalid JSON"),
+             ("batch", ["--n", "0"], "--n"),
+             ("batch", ["--ranges", "r_pi.json"], "π/2")]  # fmt: skip
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-m", "bsmc_jax", cmd, *SHORT, *args, "--out", f"p{i}.csv"],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=_env(tmp),
+            cwd=tmp,
+        )  # fmt: skip
+        for i, (cmd, args, _) in enumerate(cases)
+    ]
+    for i, p in enumerate(procs):
+        _, err = p.communicate(timeout=300)
+        _check_refused(p.returncode, err, cases[i][2], tmp / f"p{i}.csv")
 
 
 @pytest.fixture(scope="module")
@@ -219,38 +237,12 @@ BAD_BATCH = [
 ]
 
 
-def test_bad_batch_input_exits_2(tmp):
-    (tmp / "r_minmax.json").write_text(json.dumps({"theta0": [0.5, 0.1]}))
-    (tmp / "r_noise.json").write_text(json.dumps({"noise_theta": [-0.01, 0.0]}))
-    (tmp / "r_pi.json").write_text(json.dumps({"theta0": [-1.6, 0.0]}))
-    (tmp / "r_key.json").write_text(json.dumps({"theta_zero": [0, 0.1]}))
-    procs = [
-        subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "bsmc_jax",
-                "batch",
-                "--T",
-                "2",
-                "--dt",
-                "0.02",
-                *args,
-                "--out",
-                f"bad{i}.csv",
-            ],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-            env=_env(tmp),
-            cwd=tmp,
-        )
-        for i, (args, _) in enumerate(BAD_BATCH)
-    ]
-    for i, p in enumerate(procs):
-        _, err = p.communicate(timeout=300)
-        lines = [ln for ln in err.splitlines() if ln.strip()]
-        assert p.returncode == 2, (BAD_BATCH[i], err)
-        assert len(lines) == 1 and "Traceback" not in err, err
-        assert BAD_BATCH[i][1] in lines[0], lines[0]
-        assert not (tmp / f"bad{i}.csv").exists()
+@pytest.mark.parametrize("i", range(len(BAD_BATCH)), ids=[" ".join(a) for a, _ in BAD_BATCH])
+def test_bad_batch_input_exits_2(tmp, i, capsys, monkeypatch):
+    from bsmc_jax.cli import main
+
+    _bad_files(tmp)
+    monkeypatch.chdir(tmp)
+    args, message = BAD_BATCH[i]
+    rc = main(["batch", "--T", "2", "--dt", "0.02", *args, "--out", f"bad{i}.csv"])
+    _check_refused(rc, capsys.readouterr().err, message, tmp / f"bad{i}.csv")

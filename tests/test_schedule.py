@@ -25,16 +25,17 @@ from bsmc_jax import (
 )
 from bsmc_jax.cli import main
 from bsmc_jax.control.gains import hat_weights
+from tuning.objective import Objective
 from tuning.tuner import (
     CMAESMethod,
     TuneConfig,
     TuneError,
     Tuner,
     from_gains,
-    make_loss,
     refine,
     to_gains,
     tune,
+    value_and_grad,
 )
 
 SYSTEMS = ("cart-pole", "crane", "tora")
@@ -125,14 +126,22 @@ def test_scheduled_law_gradients_match_central_differences():
 TINY = TuneConfig(n_train=4, n_val=4, T=2.0, dt=0.01, steps=3, val_every=1, knots=3)
 
 
-def test_objective_gradient_in_the_knot_parameters_matches_central_differences():
-    tuner = Tuner(TINY)
-    loss = make_loss(TINY)
-    z = jnp.asarray(from_gains(TINY.init_theta, TINY.bounds))
+@pytest.mark.slow
+def test_objective_gradient_in_both_modes_matches_central_differences():
+    """The tuner's objective (with its total-variation and overshoot terms on) in the knot
+    parameters: the reverse-mode gradient equals the forward-mode one and central
+    differences."""
+    cfg = dataclasses.replace(TINY, objective=Objective(w_tv=0.01, w_overshoot=0.5))
+    train = Tuner(cfg).train
+    z = jnp.asarray(from_gains(cfg.init_theta, cfg.bounds))
     z = z + 0.3 * jnp.asarray(np.random.default_rng(4).standard_normal(z.shape))
-    vg = jax.jit(jax.value_and_grad(lambda z_: loss(z_, tuner.train)[0]))
-    g = np.asarray(vg(z)[1])
-    f = lambda z_: vg(z_)[0]  # noqa: E731  (the differences reuse the one compiled program)
+    rev = jax.jit(value_and_grad(cfg))
+    (J, _), g = rev(z, train)
+    (J_fwd, _), g_fwd = jax.jit(value_and_grad(dataclasses.replace(cfg, grad="fwd")))(z, train)
+    assert float(J) == pytest.approx(float(J_fwd), rel=1e-12)
+    np.testing.assert_allclose(np.asarray(g_fwd), np.asarray(g), rtol=1e-8, atol=1e-12)
+    g = np.asarray(g)
+    f = lambda z_: rev(z_, train)[0][0]  # noqa: E731  (the differences reuse its program)
     assert np.count_nonzero(g) > 8  # more than one knot's gains move the cost
     for idx in [(0, 0), (1, 2), (2, 5), (1, 7), (0, 4)]:
         e = np.zeros(z.shape)
@@ -374,8 +383,9 @@ def test_a_schedule_with_equal_rows_is_the_constant_law_bit_for_bit():
 
 
 def test_constant_schedules_simulate_as_the_constant_law():
-    """A scheduled controller simulates like a constant one (jit sees a pytree): one knot
-    bit for bit, two equal knots to rounding. (One system: the loop is every system's.)"""
+    """A scheduled controller simulates like a constant one (jit sees a pytree), one knot
+    bit for bit (equal knots give the constant law bit for bit: the test above). (One
+    system: the loop is every system's.)"""
     system = get_system("cart-pole")
     scenario = Scenario.default_for(system)
     ref = simulate(BSMC.for_system(system, gains=Gains()), scenario, T=0.5)
@@ -383,9 +393,6 @@ def test_constant_schedules_simulate_as_the_constant_law():
     traj = simulate(BSMC.for_system(system, gains=one), scenario, T=0.5)
     np.testing.assert_array_equal(np.asarray(traj.x), np.asarray(ref.x))
     np.testing.assert_array_equal(np.asarray(traj.u), np.asarray(ref.u))
-    two = ScheduledGains.constant(Gains(), "theta", [0.0, 0.7])
-    traj = simulate(BSMC.for_system(system, gains=two), scenario, T=0.5)
-    np.testing.assert_allclose(np.asarray(traj.x), np.asarray(ref.x), rtol=0, atol=1e-13)
 
 
 @pytest.mark.slow

@@ -31,8 +31,10 @@ def test_tune_writes_a_gains_file_whose_metrics_bsmc_batch_reproduces(tmp_path, 
     ``tests/test_systems_cli.py::test_batch_and_tune_round_trip[crane]``. (In this process:
     ``bsmc batch`` below then runs the program that computed the file's metrics.)"""
     d = tmp_path
-    args = [*TINY, "--knots", "3", "--out", str(d / "g.json"), "--plot", str(d / "curve.png"),
-            "--seed", "5"]  # fmt: skip
+    # (CMA-ES on all three knots: its candidates then score in the same program as the
+    # gradient phase's and the start's)
+    args = [*TINY, "--knots", "3", "--hybrid-knots", "3", "--out", str(d / "g.json"),
+            "--plot", str(d / "curve.png"), "--seed", "5"]  # fmt: skip
     assert main(["tune", *args]) == 0
     res = capsys.readouterr()
     doc = json.loads((d / "g.json").read_text())

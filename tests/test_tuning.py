@@ -1,4 +1,5 @@
-"""The tuner (issue 4): surrogate, gradients in both modes, one compiled step, resume."""
+"""The tuner: surrogate, one compiled step, resume, revert, sharding (gradients in both modes
+against finite differences: tests/test_schedule.py)."""
 
 from __future__ import annotations
 
@@ -27,7 +28,6 @@ from tuning.tuner import (
     from_gains,
     to_gains,
     tune,
-    value_and_grad,
 )
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -76,30 +76,6 @@ def test_reparameterisation_round_trip_and_bounds():
     z32 = jnp.asarray(from_gains(theta, b), jnp.float32)
     assert to_gains(z32, b).dtype == jnp.float32
     np.testing.assert_allclose(np.asarray(to_gains(z32, b)), theta, rtol=1e-5)
-
-
-def _loss_and_grads(cfg):
-    train = Tuner(cfg).train
-    z0 = jnp.asarray(from_gains(np.asarray(cfg.init), cfg.bounds))
-    return train, z0
-
-
-@pytest.mark.slow
-def test_reverse_and_forward_gradients_agree_with_finite_differences():
-    cfg = dataclasses.replace(TINY, objective=Objective(w_tv=0.01, w_overshoot=0.5))
-    train, z0 = _loss_and_grads(cfg)
-    rev = jax.jit(value_and_grad(cfg))
-    (J_rev, _), g_rev = rev(z0, train)
-    (J_fwd, _), g_fwd = jax.jit(value_and_grad(dataclasses.replace(cfg, grad="fwd")))(z0, train)
-    assert float(J_rev) == pytest.approx(float(J_fwd), rel=1e-12)
-    np.testing.assert_allclose(np.asarray(g_fwd), np.asarray(g_rev), rtol=1e-8, atol=1e-12)
-    loss = lambda z: rev(z, train)[0][0]  # noqa: E731  (the differences reuse its program)
-    h = 1e-5
-    fd = np.array(
-        [(float(loss(z0.at[i].add(h))) - float(loss(z0.at[i].add(-h)))) / (2 * h) for i in range(8)]
-    )
-    scale = np.max(np.abs(fd))
-    np.testing.assert_allclose(np.asarray(g_rev), fd, rtol=1e-5, atol=1e-5 * scale)
 
 
 @pytest.fixture(scope="module")
@@ -323,10 +299,8 @@ def test_tuners_differing_only_in_the_loops_settings_share_their_programs():
     J2, _ = second.evaluate(second.init_state().z, second.val)
     assert len(_PROGRAMS) == n and second.compile_s == 0.0
     np.testing.assert_array_equal(np.asarray(J1), np.asarray(J2))
-    # a setting the programs read: another program
-    third = Tuner(dataclasses.replace(cfg, epsilon=0.02))
-    third.evaluate(third.init_state().z, third.val)
-    assert third.compile_s > 0
+    # a setting the programs read: another key, so another program
+    assert program_settings(dataclasses.replace(cfg, epsilon=0.02)) != program_settings(cfg)
     # every setting left out is one of the configuration's, and T is not among them
     names = {f.name for f in dataclasses.fields(TuneConfig)}
     assert set(NOT_IN_PROGRAMS) <= names and "T" not in NOT_IN_PROGRAMS
