@@ -20,21 +20,21 @@ os.environ.setdefault("BSMC_HOST_DEVICES", "1")
 # the xdist workers take whole modules (`--dist loadfile`) in collection order, so starting
 # with the longest keeps one worker from running a long module alone at the end.
 _MODULE_SECONDS = {
-    "test_schedule.py": 160,
-    "test_systems.py": 107,
-    "test_generated_laws.py": 97,
-    "test_tuning.py": 92,
-    "test_host_devices.py": 88,
-    "test_docs.py": 86,
-    "test_systems_cli.py": 81,
-    "test_newcomer.py": 80,
-    "test_simulate.py": 50,
-    "test_tune_cli.py": 50,
-    "test_baselines.py": 50,
-    "test_controller.py": 44,
-    "test_batch.py": 42,
-    "test_cli.py": 30,
-    "test_processes.py": 29,
+    "test_schedule.py": 134,
+    "test_tuning.py": 84,
+    "test_systems.py": 83,
+    "test_generated_laws.py": 72,
+    "test_systems_cli.py": 72,
+    "test_docs.py": 67,
+    "test_newcomer.py": 56,
+    "test_simulate.py": 48,
+    "test_host_devices.py": 42,
+    "test_controller.py": 42,
+    "test_cli.py": 42,
+    "test_tune_cli.py": 38,
+    "test_baselines.py": 28,
+    "test_processes.py": 27,
+    "test_batch.py": 27,
 }
 
 
