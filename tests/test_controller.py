@@ -146,11 +146,13 @@ def _numpy_plant(x, force, P):
     return np.array([pd, pdd, thd, thdd])
 
 
-@pytest.mark.parametrize("variant", ["paper", "exact"])
+@pytest.mark.parametrize("variant", ["exact"])  # the paper variant's: test_systems.py
 def test_continuous_mode_matches_scipy_dop853(variant):
     """The continuous-mode closed loop (RK4, 1 ms) against solve_ivp DOP853 at rtol = atol =
     1e-12 of the same law on an independent NumPy plant: max state error ≤ 1e-6 over 10 s.
-    The scenario has plant errors, friction and a smooth force on from t = 0."""
+    The scenario has plant errors, friction and a smooth force on from t = 0. (The paper
+    variant, the default, against the symbolic plant for every system:
+    tests/test_systems.py::test_continuous_mode_matches_scipy_dop853.)"""
     scen = Scenario(
         x0=np.array([0.1, 0.0, 0.5, -0.2]),
         amplitude=0.4,
