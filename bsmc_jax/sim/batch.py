@@ -201,9 +201,9 @@ def simulate_batch(
     features = scenario_features(scenarios)
     # The outputs' own bands made explicit: a call with the default and one naming them
     # (as the tuner's metrics do) run one compiled program.
-    bands = tuple(
-        float(b) for b in (tuple(o.band for o in plant.outputs) if bands is None else bands)
-    )
+    if bands is None:
+        bands = tuple(o.band for o in plant.outputs)
+    bands = tuple(float(b) for b in bands)
     devices = list(jax.local_devices() if devices is None else devices)
     n_dev = len(devices)
     chunk = chunk_size(B, n_dev, chunk)
