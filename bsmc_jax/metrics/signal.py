@@ -198,6 +198,11 @@ class TrajectoryMetrics:
         return cols
 
 
+def settling_bands(system: System, bands: tuple[float, ...] | None = None) -> tuple:
+    """``bands`` as a tuple, or by default each output's own settling band."""
+    return tuple(o.band for o in system.outputs) if bands is None else tuple(bands)
+
+
 def trajectory_metrics(
     traj: Trajectory,
     scenario: Scenario,
@@ -216,7 +221,7 @@ def trajectory_metrics(
         bands: absolute settling band per output (default: the outputs' own).
     """
     system = CartPole() if system is None else system
-    bands = tuple(o.band for o in system.outputs) if bands is None else tuple(bands)
+    bands = settling_bands(system, bands)
     t = traj.t
     transient = t < scenario.t_on
     disturbance = t >= scenario.t_on

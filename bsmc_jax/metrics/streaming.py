@@ -29,7 +29,7 @@ from .accumulators import (
     settling_init,
     settling_update,
 )
-from .signal import SignalMetrics, TrajectoryMetrics
+from .signal import SignalMetrics, TrajectoryMetrics, settling_bands
 
 #: Target number of checkpoint segments per run.
 N_SEGMENTS = 128
@@ -199,7 +199,7 @@ def stream_metrics(
     dtype = init.t_diverged.dtype
     outputs = plant.outputs
     n_out = len(outputs)
-    bands = tuple(o.band for o in outputs) if bands is None else tuple(bands)
+    bands = settling_bands(plant, bands)
     K = _WINDOWS * n_out  # accumulators, window-major
     b_abs = jnp.asarray(bands * _WINDOWS, dtype)
     n_rise = 2 * n_out  # the transient and disturbance windows need rise times

@@ -12,7 +12,7 @@ import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from ..metrics.signal import TrajectoryMetrics
+from ..metrics.signal import TrajectoryMetrics, settling_bands
 from ..metrics.streaming import stream_metrics
 from ..systems import CartPole, System
 from .loop import (
@@ -201,9 +201,7 @@ def simulate_batch(
     features = scenario_features(scenarios)
     # The outputs' own bands made explicit: a call with the default and one naming them
     # (as the tuner's metrics do) run one compiled program.
-    if bands is None:
-        bands = tuple(o.band for o in plant.outputs)
-    bands = tuple(float(b) for b in bands)
+    bands = tuple(float(b) for b in settling_bands(plant, bands))
     devices = list(jax.local_devices() if devices is None else devices)
     n_dev = len(devices)
     chunk = chunk_size(B, n_dev, chunk)
