@@ -6,6 +6,8 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+from types import SimpleNamespace
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -328,6 +330,63 @@ def test_with_resample_each_cmaes_generation_draws_the_minibatch_of_its_count():
     assert not np.array_equal(seen[0], seen[1])
     fixed = Tuner(dataclasses.replace(cfg, resample=False))
     assert fixed.train_batch(5) is fixed.train
+
+
+class _Batch(NamedTuple):
+    x0: np.ndarray
+
+
+class _Spread(_Quadratic):
+    """A stand-in tuner whose scenario ``i`` costs ``a_i·(1 + s)`` for candidate ``s`` (``a_i``
+    the scenario's ``x0[i, 0]``), and whose scenario 0 diverges for candidate 0 alone; each
+    unit draws fresh scenarios."""
+
+    sharding = None
+
+    def __init__(self, cfg):
+        super().__init__(cfg, np.zeros((cfg.knots, 8)))
+        self.seen = []
+
+    def train_batch(self, unit):
+        rng = np.random.default_rng(100 + unit)
+        return _Batch(rng.uniform(0.0, 1.0, (self.cfg.n_train, 4)))
+
+    def evaluate(self, z, scenarios):
+        self.seen.append(np.asarray(scenarios.x0))
+        a = np.asarray(scenarios.x0)[:, 0]
+        cost = a[None, :] * (1.0 + np.arange(len(z)))[:, None]
+        diverged = np.zeros_like(cost, bool)
+        diverged[0, 0] = True
+        return cost.mean(axis=1), SimpleNamespace(cost=cost, diverged=diverged)
+
+
+def test_hard_keep_carries_the_scenarios_whose_costs_spread_most_into_the_next_generation():
+    """``hard_keep = h``: each generation after the first evaluates ``n_train − h`` fresh
+    scenarios and the ``h`` of the generation before on which the population's costs
+    (divergence penalty included) had the largest standard deviation."""
+    pytest.importorskip("cmaes", reason="CMA-ES needs the cmaes extra")
+    cfg = dataclasses.replace(TINY, n_train=12, knots=2, method="cmaes", resample=True, hard_keep=3)
+    fake = _Spread(cfg)
+    m = CMAESMethod(fake)
+    m.advance(fake, 0.0)
+    m.advance(fake, 0.0)
+    first, second = fake.seen
+    fresh = fake.train_batch(1).x0
+    np.testing.assert_array_equal(second[:9], fresh[:9])
+    # By hand: the spread of a_i·(1 + s) over s is a_i·std(1..S); scenario 0 adds
+    # w_div·std of one divergence among S candidates, far larger with w_div = 20.
+    S = m.es.population_size
+    spread = first[:, 0] * np.std(1.0 + np.arange(S))
+    spread[0] = np.std(
+        first[0, 0] * (1.0 + np.arange(S)) + cfg.objective.w_div * (np.arange(S) == 0)
+    )
+    expect = np.sort(np.argsort(-spread)[:3])
+    assert 0 in expect
+    np.testing.assert_array_equal(second[9:], first[expect])
+    with pytest.raises(TuneError, match="hard_keep needs resample"):
+        dataclasses.replace(cfg, resample=False)
+    with pytest.raises(TuneError, match="hard_keep must be an integer in"):
+        dataclasses.replace(cfg, hard_keep=12)
 
 
 def test_the_hybrids_gradient_steps_draw_on_after_its_cmaes_generations():

@@ -221,6 +221,14 @@ def add_parser(sub, S) -> None:
         help=f"CMA-ES initial step, in the reparameterised gains ({d.sigma0:g})",
     )
     o.add_argument(
+        "--hard-keep",
+        type=int,
+        default=d.hard_keep,
+        metavar="N",
+        help="CMA-ES with --resample: carry the N scenarios of each generation on which the "
+        f"population's costs spread most into the next one's batch ({d.hard_keep})",
+    )
+    o.add_argument(
         "--warm-start",
         type=cli.finite("--warm-start"),
         metavar="T_SHORT",
@@ -550,6 +558,10 @@ def check(args: argparse.Namespace, S) -> _Prepared:
         raise BadInput(f"--budget must be > 0 seconds, got {budget:g}")
     if not (math.isfinite(args.sigma0) and args.sigma0 > 0):
         raise BadInput(f"--sigma0 must be > 0, got {args.sigma0:g}")
+    if args.hard_keep and not 0 < args.hard_keep < args.train:
+        raise BadInput(f"--hard-keep must be in [0, --train = {args.train}), got {args.hard_keep}")
+    if args.hard_keep and not args.resample:
+        raise BadInput("--hard-keep needs --resample (a fixed batch keeps every scenario)")
     hybrid_knots = args.hybrid_knots
     if not cli.given(args, "--hybrid-knots"):
         hybrid_knots = min(hybrid_knots, args.knots)  # a default coarser than --knots
@@ -644,6 +656,7 @@ def check(args: argparse.Namespace, S) -> _Prepared:
             budget=budget,
             popsize=args.popsize,
             sigma0=args.sigma0,
+            hard_keep=args.hard_keep,
             warm_T=args.warm_start,
             smooth=(
                 args.smooth

@@ -184,6 +184,9 @@ class TuneConfig:
     budget: float | None = _D.budget  # seconds of tuning (compilation excluded); None: `steps`
     popsize: int | None = None  # CMA-ES population; None: 4 + ⌊3 ln d⌋
     sigma0: float = _D.sigma0  # CMA-ES initial step, in z
+    # CMA-ES with resample: training slots of each generation kept for the scenarios of the
+    # generation before on which the population's costs differed most.
+    hard_keep: int = _D.hard_keep
     warm_T: float | None = None  # short horizon of a warm start; None: none
     warm_fraction: float = 0.5  # share of the run on the short horizon (at most 0.7)
     smooth: float = _D.smooth  # weight of the schedule's roughness in the gradient methods' cost
@@ -233,6 +236,13 @@ class TuneConfig:
             raise TuneError(f"popsize must be an integer >= 2, got {self.popsize!r}")
         if not (math.isfinite(self.sigma0) and self.sigma0 > 0):
             raise TuneError(f"sigma0 must be > 0, got {self.sigma0}")
+        if not isinstance(self.hard_keep, int) or not 0 <= self.hard_keep < self.n_train:
+            raise TuneError(
+                f"hard_keep must be an integer in [0, n_train = {self.n_train}), "
+                f"got {self.hard_keep!r}"
+            )
+        if self.hard_keep and not self.resample:
+            raise TuneError("hard_keep needs resample: a fixed training batch keeps every scenario")
         if self.restarts > 1 and self.method in ("cmaes", "hybrid"):
             raise TuneError(f"restarts apply to the gradient methods, not {self.method}")
         variable = self.schedule_variable or sc.schedule_variable

@@ -54,4 +54,5 @@ TUNE = types.SimpleNamespace(
     resample=False,
     budget=None,
     sigma0=0.5,
+    hard_keep=0,
 )

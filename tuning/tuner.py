@@ -308,8 +308,8 @@ def _place(tree, sharding):
 #: and the learning-rate schedule, which each step passes in as an argument.
 NOT_IN_PROGRAMS = (
     "steps", "val_every", "patience", "revert", "budget", "method", "popsize", "sigma0",
-    "warm_T", "warm_fraction", "hybrid_split", "hybrid_knots", "restarts", "restart_scale",
-    "schedule",
+    "hard_keep", "warm_T", "warm_fraction", "hybrid_split", "hybrid_knots", "restarts",
+    "restart_scale", "schedule",
 )  # fmt: skip
 _DEFAULTS = {f.name: f.default for f in dataclasses.fields(TuneConfig)}
 
@@ -585,6 +585,7 @@ class CMAESMethod:
         self.best = (math.inf, z0)
         self.cfg = cfg
         self.generation = 0  # draws the generation's training batch with --resample
+        self.kept = None  # with hard_keep: the scenarios carried into the next generation
 
     def evaluated(self, z: np.ndarray) -> np.ndarray:
         """Rows ``z`` (``(n, *shape)``) as the tuner evaluates them: a coarser schedule than
@@ -601,9 +602,12 @@ class CMAESMethod:
     def advance(self, tuner: Tuner, progress: float) -> tuple[float, bool]:
         del progress
         xs = np.stack([self.es.ask() for _ in range(self.es.population_size)])
-        J, _ = tuner.evaluate(self.evaluated(xs), tuner.train_batch(self.generation))
+        train = self.with_kept(tuner, tuner.train_batch(self.generation))
+        J, parts = tuner.evaluate(self.evaluated(xs), train)
         self.generation += 1
         J = np.asarray(J, np.float64)
+        if self.cfg.hard_keep:
+            self.keep_hardest(train, parts)
         # A non-finite cost ranks last; CMA-ES itself needs finite values.
         ranked = np.where(np.isfinite(J), J, np.finfo(np.float64).max / 4)
         self.es.tell(list(zip(xs, ranked, strict=True)))
@@ -611,6 +615,28 @@ class CMAESMethod:
         if ranked[k] < self.best[0]:
             self.best = (float(ranked[k]), xs[k].reshape(self.shape))
         return float(np.min(ranked)), True
+
+    def with_kept(self, tuner: Tuner, train):
+        """The generation's fresh training batch with its last ``hard_keep`` scenarios
+        replaced by those kept from the generation before (the same shape and placement, so
+        the compiled evaluation is reused)."""
+        if self.kept is None:
+            return train
+        n = self.cfg.n_train - self.cfg.hard_keep
+        merged = jax.tree.map(lambda a, k: np.concatenate([np.asarray(a)[:n], k]), train, self.kept)
+        return jax.device_put(merged, tuner.sharding)
+
+    def keep_hardest(self, train, parts: ScenarioCost) -> None:
+        """Keep the ``hard_keep`` scenarios of ``train`` on which the population's costs
+        (each scenario's share of the objective, divergence penalty included) spread the
+        most: those that decide the ranking, such as starts that only some candidates
+        stabilise. A scenario every candidate loses, or every one settles alike, ranks
+        nothing and is not kept."""
+        w = self.cfg.objective.w_div
+        c = np.asarray(parts.cost, np.float64) + w * np.asarray(parts.diverged, np.float64)
+        spread = np.nan_to_num(np.std(c, axis=0), nan=0.0)
+        idx = np.sort(np.argsort(-spread, kind="stable")[: self.cfg.hard_keep])
+        self.kept = jax.tree.map(lambda a: np.asarray(a)[idx], train)
 
     def candidates(self) -> np.ndarray:
         """The distribution's mean, as the one candidate to validate (a copy: ``cmaes``
