@@ -73,6 +73,10 @@ def test_errors_in_input_files_and_settings_are_found_without_jax(tmp_path):
         (["tune", "--method", "cmaes", "--popsize", "1"], "popsize"),
         (["tune", "--hard-keep", "32", "--resample"], "--hard-keep must be in [0, --train = 32)"),
         (["tune", "--hard-keep", "4"], "--hard-keep needs --resample"),
+        (
+            ["tune", "--method", "gradient", "--resample", "--hard-keep", "4"],
+            "not --method gradient",
+        ),
         (["simulate", "--T", "1", "--dt", "0.3"], "not a whole number of steps"),
         (["simulate", "--theta0", "2"], "outside the controller's domain"),
     ]

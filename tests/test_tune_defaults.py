@@ -40,6 +40,7 @@ def test_the_crane_tunes_with_its_own_defaults():
     assert (cfg.budget, cfg.sigma0, cfg.hybrid_knots, cfg.hybrid_split) == (300.0, 0.3, 4, 0.85)
     assert (cfg.n_train, cfg.resample, cfg.lr, cfg.smooth, cfg.revert) == (64, True, 0.03, 0, 2)
     assert cfg.method == ("hybrid" if HAVE_CMAES else "gradient")
+    assert cfg.hard_keep == (8 if HAVE_CMAES else 0)
 
 
 def test_options_given_override_the_cranes_defaults():
@@ -50,7 +51,9 @@ def test_options_given_override_the_cranes_defaults():
     cfg = configured("--system", "crane", "--knots", "1")  # its 4 CMA-ES knots become 1
     assert cfg.knots == 1 and cfg.hybrid_knots == 1
     cfg = configured("--system", "crane", "--no-resample", "--sigma0", "0.5", "--lr", "0.1")
-    assert (cfg.resample, cfg.sigma0, cfg.lr) == (False, 0.5, 0.1)
+    assert (cfg.resample, cfg.sigma0, cfg.lr, cfg.hard_keep) == (False, 0.5, 0.1, 0)
+    assert configured("--system", "crane", "--train", "16").hard_keep == (4 if HAVE_CMAES else 0)
+    assert configured("--system", "crane", "--method", "gradient").hard_keep == 0
     cfg = configured("--system", "crane", "--method", "gradient", "--checkpoint", "ck")
     assert cfg.budget is None and cfg.steps == TUNE.steps
 

@@ -558,9 +558,13 @@ def check(args: argparse.Namespace, S) -> _Prepared:
         raise BadInput(f"--budget must be > 0 seconds, got {budget:g}")
     if not (math.isfinite(args.sigma0) and args.sigma0 > 0):
         raise BadInput(f"--sigma0 must be > 0, got {args.sigma0:g}")
-    if args.hard_keep and not 0 < args.hard_keep < args.train:
-        raise BadInput(f"--hard-keep must be in [0, --train = {args.train}), got {args.hard_keep}")
-    if args.hard_keep and not args.resample:
+    hard_keep = args.hard_keep
+    if not cli.given(args, "--hard-keep"):
+        # A system's default: none for a fixed batch, at most a quarter of a smaller one.
+        hard_keep = min(hard_keep, args.train // 4) if args.resample else 0
+    if hard_keep and not 0 < hard_keep < args.train:
+        raise BadInput(f"--hard-keep must be in [0, --train = {args.train}), got {hard_keep}")
+    if hard_keep and not args.resample:
         raise BadInput("--hard-keep needs --resample (a fixed batch keeps every scenario)")
     hybrid_knots = args.hybrid_knots
     if not cli.given(args, "--hybrid-knots"):
@@ -583,6 +587,10 @@ def check(args: argparse.Namespace, S) -> _Prepared:
             raise BadInput(
                 f"--method {method} needs the 'cmaes' package: pip install 'bsmc_jax[cmaes]'"
             )
+    if cli.given(args, "--hard-keep") and hard_keep and method not in ("cmaes", "hybrid"):
+        raise BadInput(f"--hard-keep acts on CMA-ES's generations, not --method {method}")
+    if method not in ("cmaes", "hybrid"):
+        hard_keep = 0  # a system's default, for the CMA-ES it does not run
     if args.checkpoint and (budget is not None or method in ("cmaes", "hybrid")):
         raise BadInput(
             "--checkpoint works with --method gradient or lbfgs counted in --steps, "
@@ -656,7 +664,7 @@ def check(args: argparse.Namespace, S) -> _Prepared:
             budget=budget,
             popsize=args.popsize,
             sigma0=args.sigma0,
-            hard_keep=args.hard_keep,
+            hard_keep=hard_keep,
             warm_T=args.warm_start,
             smooth=(
                 args.smooth
