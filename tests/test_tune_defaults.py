@@ -40,7 +40,7 @@ def test_the_crane_tunes_with_its_own_defaults():
     assert (cfg.budget, cfg.sigma0, cfg.hybrid_knots, cfg.hybrid_split) == (300.0, 0.3, 4, 0.85)
     assert (cfg.n_train, cfg.resample, cfg.lr, cfg.smooth, cfg.revert) == (64, True, 0.03, 0, 2)
     assert cfg.method == ("hybrid" if HAVE_CMAES else "gradient")
-    assert cfg.hard_keep == (8 if HAVE_CMAES else 0)
+    assert (cfg.hard_keep, cfg.popsize) == ((8 if HAVE_CMAES else 0), 24)
 
 
 def test_options_given_override_the_cranes_defaults():
@@ -54,6 +54,7 @@ def test_options_given_override_the_cranes_defaults():
     assert (cfg.resample, cfg.sigma0, cfg.lr, cfg.hard_keep) == (False, 0.5, 0.1, 0)
     assert configured("--system", "crane", "--train", "16").hard_keep == (4 if HAVE_CMAES else 0)
     assert configured("--system", "crane", "--method", "gradient").hard_keep == 0
+    assert configured("--system", "crane", "--popsize", "10").popsize == 10
     cfg = configured("--system", "crane", "--method", "gradient", "--checkpoint", "ck")
     assert cfg.budget is None and cfg.steps == TUNE.steps
 
@@ -63,5 +64,6 @@ def test_systems_without_own_defaults_keep_the_commands(system):
     cfg = configured("--system", system)
     assert cfg.budget is None and cfg.steps == TUNE.steps
     assert (cfg.sigma0, cfg.hybrid_knots, cfg.resample, cfg.n_train) == (0.5, 1, False, 32)
+    assert (cfg.popsize, cfg.hard_keep) == (None, 0)
     assert (cfg.lr, cfg.smooth) == (SCHEDULED_LR, SCHEDULED_SMOOTH)
     assert configured("--system", system, "--knots", "1").lr == TUNE.lr

@@ -212,7 +212,9 @@ def add_parser(sub, S) -> None:
     o.add_argument(
         "--popsize",
         type=cli.positive_int("--popsize"),
-        help="CMA-ES population (4 + 3 ln d for d parameters)",
+        default=own.get("popsize"),
+        help="CMA-ES population "
+        + (f"({own['popsize']})" if "popsize" in own else "(4 + 3 ln d for d parameters)"),
     )
     o.add_argument(
         "--sigma0",

@@ -307,14 +307,16 @@ class CraneInfo(SystemInfo):
     # gains where one on the swing angle |φ| reached 5 % (docs/tuning.md, the crane).
     schedule_variable = "p"
     schedule_span = 1.5  # m: the sampled |p0| ≤ 1.5
-    # The best measured over three seeds, 8–10 % below the shipped gains in 5 minutes
-    # (docs/tuning.md): CMA-ES on a 4-knot schedule with small steps, fresh training
-    # scenarios every generation and step (a fixed batch overfit) but for the 8 of the
-    # generation before that split its population most, then Adam on 16 knots.
+    # The best measured over three seeds, 9–11 % below the shipped gains in 5 minutes
+    # (docs/tuning.md): CMA-ES on a 4-knot schedule with small steps and a population of
+    # 24, fresh training scenarios every generation and step (a fixed batch overfit) but
+    # for the 8 of the generation before that split its population most, then Adam on 16
+    # knots.
     tune_defaults = {
         "n_train": 64,
         "resample": True,
         "hard_keep": 8,
+        "popsize": 24,
         "budget": 300.0,
         "sigma0": 0.3,
         "hybrid_knots": 4,
