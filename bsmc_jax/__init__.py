@@ -9,7 +9,6 @@ baselines), ``sim/`` (scenarios, sampler, loop, batches), ``metrics/`` (stored a
 """
 
 import importlib
-import importlib.metadata
 from typing import TYPE_CHECKING
 
 # The public names, each loaded from its module on first use (PEP 562): ``import bsmc_jax``
@@ -105,6 +104,17 @@ __all__ = sorted(_LAZY)
 
 
 def __getattr__(name: str):
+    if name == "__version__":
+        # Read from the installed metadata on first use, not while ``bsmc`` starts (a
+        # Ctrl-C in that scan, before the command can catch it, printed a traceback).
+        from importlib import metadata
+
+        try:
+            value = metadata.version("bsmc_jax")
+        except metadata.PackageNotFoundError:  # running from a source tree
+            value = "0.0.0+unknown"
+        globals()[name] = value
+        return value
     module = _LAZY.get(name)
     if module is None:
         raise AttributeError(f"module 'bsmc_jax' has no attribute {name!r}")
@@ -203,8 +213,3 @@ if TYPE_CHECKING:
     from .systems.cart_pole import cart_pole_dynamics as cart_pole_dynamics
     from .systems.cart_pole import paper_scenario as paper_scenario
     from .systems.cart_pole import total_energy as total_energy
-
-try:
-    __version__ = importlib.metadata.version("bsmc_jax")
-except importlib.metadata.PackageNotFoundError:  # running from a source tree
-    __version__ = "0.0.0+unknown"

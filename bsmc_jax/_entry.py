@@ -9,7 +9,26 @@ EARLY_INTERRUPT = "bsmc: interrupted before any result; nothing was written"
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run the ``bsmc`` command (:func:`bsmc_jax.cli.main.main`) on ``argv``."""
+    """Run the ``bsmc`` command (:func:`bsmc_jax.cli.main.main`) on ``argv``.
+
+    After a Ctrl-C (status 130) the process ends at once, its streams flushed: every output
+    is already whole on disk or absent, and an interpreter shutdown after an early interrupt
+    now and then ended the process by the signal itself (status -2 instead of 130: once in
+    140 interrupts at random times on a loaded machine, and in 2 of 8 test-suite runs)."""
+    rc = _run(argv)
+    if rc == 130 and argv is None:  # the command itself, not a call from Python code
+        import os
+
+        for stream in (sys.stdout, sys.stderr):
+            try:
+                stream.flush()
+            except (OSError, ValueError):
+                pass
+        os._exit(130)
+    return rc
+
+
+def _run(argv: list[str] | None) -> int:
     import signal
 
     seen = []
