@@ -744,13 +744,15 @@ def run(args: argparse.Namespace, S) -> int:
         else f"gains scheduled on |{cfg.variable}|, {cfg.knots} knots on "
         f"[0, {cfg.knot_values[-1]:g}] {unit}"
     )
+    es = f"sigma0 {cfg.sigma0:g}" + (f", population {cfg.popsize}" if cfg.popsize else "")
+    es += f", keeping {cfg.hard_keep} scenarios per generation" if cfg.hard_keep else ""
     how = {
         "gradient": f"gradient ({cfg.optimizer}, lr {cfg.lr:g} {cfg.schedule}, --grad {cfg.grad})",
         "lbfgs": "L-BFGS (optax, zoom line search)",
-        "cmaes": f"CMA-ES (cmaes, sigma0 {cfg.sigma0:g})",
+        "cmaes": f"CMA-ES (cmaes, {es})",
         "hybrid": "hybrid: CMA-ES on "
         + ("constant gains" if cfg.hybrid_knots == 1 else f"a {cfg.hybrid_knots}-knot schedule")
-        + f" (sigma0 {cfg.sigma0:g}) for {cfg.hybrid_split:.0%} of the run, then "
+        + f" ({es}) for {cfg.hybrid_split:.0%} of the run, then "
         f"{cfg.optimizer} (lr {cfg.lr:g}) on the schedule",
     }[cfg.method]
     if fallback:
