@@ -100,6 +100,16 @@ def test_tune_writes_a_gains_file_whose_metrics_bsmc_batch_reproduces(tmp_path, 
             assert v[mine] == pytest.approx(ref, rel=1e-9), mine
 
 
+def test_a_warm_start_is_named_in_the_header(tmp_path, capsys):
+    """The first line names both horizons when ``--warm-start`` shortens the first half."""
+    out = tmp_path / "g.json"
+    args = [*TINY, "--method", "gradient", "--knots", "1", "--warm-start", "1", "--out", str(out)]
+    assert main(["tune", *args]) == 0
+    first = capsys.readouterr().out.splitlines()[0]
+    assert "scenarios, T = 3 s (1 s for the first 50% of the run), dt = 0.01 s" in first, first
+    assert json.loads(out.read_text())["schema"] == "bsmc-gains/2"
+
+
 @pytest.mark.parametrize(
     "args, message",
     [

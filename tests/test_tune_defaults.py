@@ -41,6 +41,7 @@ def test_the_crane_tunes_with_its_own_defaults():
     assert (cfg.n_train, cfg.resample, cfg.lr, cfg.smooth, cfg.revert) == (64, True, 0.03, 0, 2)
     assert cfg.method == ("hybrid" if HAVE_CMAES else "gradient")
     assert (cfg.hard_keep, cfg.popsize) == ((8 if HAVE_CMAES else 0), 24)
+    assert (cfg.warm_T, cfg.warm_fraction) == (6.0, 0.5)
 
 
 def test_options_given_override_the_cranes_defaults():
@@ -57,6 +58,12 @@ def test_options_given_override_the_cranes_defaults():
     assert configured("--system", "crane", "--popsize", "10").popsize == 10
     cfg = configured("--system", "crane", "--method", "gradient", "--checkpoint", "ck")
     assert cfg.budget is None and cfg.steps == TUNE.steps
+    assert configured("--system", "crane", "--warm-start", "0").warm_T is None
+    assert configured("--system", "crane", "--warm-start", "3").warm_T == 3.0
+    # Its 6 s warm start gives way to a horizon or a step it does not fit ...
+    assert configured("--system", "crane", "--T", "5").warm_T is None
+    assert configured("--system", "crane", "--dt", "0.007", "--T", "7").warm_T is None
+    # ... while a warm start given that does not fit is refused (tests/test_tune_cli.py).
 
 
 @pytest.mark.parametrize("system", ["cart-pole", "tora"])
@@ -64,6 +71,6 @@ def test_systems_without_own_defaults_keep_the_commands(system):
     cfg = configured("--system", system)
     assert cfg.budget is None and cfg.steps == TUNE.steps
     assert (cfg.sigma0, cfg.hybrid_knots, cfg.resample, cfg.n_train) == (0.5, 1, False, 32)
-    assert (cfg.popsize, cfg.hard_keep) == (None, 0)
+    assert (cfg.popsize, cfg.hard_keep, cfg.warm_T) == (None, 0, None)
     assert (cfg.lr, cfg.smooth) == (SCHEDULED_LR, SCHEDULED_SMOOTH)
     assert configured("--system", system, "--knots", "1").lr == TUNE.lr

@@ -233,8 +233,10 @@ def add_parser(sub, S) -> None:
     o.add_argument(
         "--warm-start",
         type=cli.finite("--warm-start"),
+        default=d.warm_T,
         metavar="T_SHORT",
-        help="tune on the horizon T_SHORT [s] for the first half of the run, then on --T",
+        help="tune on the horizon T_SHORT [s] for the first half of the run, then on --T; "
+        f"0: the full horizon throughout ({'none' if d.warm_T is None else f'{d.warm_T:g}'})",
     )
     o.add_argument(
         "--lr",
@@ -568,6 +570,17 @@ def check(args: argparse.Namespace, S) -> _Prepared:
         raise BadInput(f"--hard-keep must be in [0, --train = {args.train}), got {hard_keep}")
     if hard_keep and not args.resample:
         raise BadInput("--hard-keep needs --resample (a fixed batch keeps every scenario)")
+    warm_T = args.warm_start if args.warm_start != 0 else None
+    if warm_T is not None and not cli.given(args, "--warm-start"):
+        # A system's default gives way to a horizon or step it does not fit.
+        from bsmc_jax.sim.limits import num_steps
+
+        try:
+            num_steps(warm_T, args.dt)
+            fits = warm_T < args.T
+        except ValueError:
+            fits = False
+        warm_T = warm_T if fits else None
     hybrid_knots = args.hybrid_knots
     if not cli.given(args, "--hybrid-knots"):
         hybrid_knots = min(hybrid_knots, args.knots)  # a default coarser than --knots
@@ -667,7 +680,7 @@ def check(args: argparse.Namespace, S) -> _Prepared:
             popsize=args.popsize,
             sigma0=args.sigma0,
             hard_keep=hard_keep,
-            warm_T=args.warm_start,
+            warm_T=warm_T,
             smooth=(
                 args.smooth
                 if args.smooth is not None
@@ -766,9 +779,12 @@ def run(args: argparse.Namespace, S) -> int:
         if S.tune_defaults:
             how += f"; with the {S.name}'s own settings (docs/tuning.md)"
     limit = f"{cfg.budget:g} s budget" if cfg.budget is not None else f"{cfg.steps} steps"
+    horizon = f"T = {cfg.T:g} s"
+    if cfg.warm_T is not None:
+        horizon += f" ({cfg.warm_T:g} s for the first {cfg.warm_fraction:.0%} of the run)"
     print(
         f"bsmc tune: {cfg.n_train} training{' (fresh each unit)' if cfg.resample else ''} + "
-        f"{cfg.n_val} validation scenarios, T = {cfg.T:g} s, "
+        f"{cfg.n_val} validation scenarios, {horizon}, "
         f"dt = {cfg.dt:g} s, {cfg.mode}, u_max = {cfg.u_max:g} {S.input_unit}, {gains_kind}, "
         f"{limit}, {args.dtype}\nmethod: {how}",
         flush=True,

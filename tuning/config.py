@@ -187,7 +187,7 @@ class TuneConfig:
     # CMA-ES with resample: training slots of each generation kept for the scenarios of the
     # generation before on which the population's costs differed most.
     hard_keep: int = _D.hard_keep
-    warm_T: float | None = None  # short horizon of a warm start; None: none
+    warm_T: float | None = _D.warm_T  # short horizon of a warm start; None: none
     warm_fraction: float = 0.5  # share of the run on the short horizon (at most 0.7)
     smooth: float = _D.smooth  # weight of the schedule's roughness in the gradient methods' cost
     hybrid_split: float = _D.hybrid_split  # share of a hybrid run on CMA-ES over constant gains

@@ -55,4 +55,5 @@ TUNE = types.SimpleNamespace(
     budget=None,
     sigma0=0.5,
     hard_keep=0,
+    warm_T=None,
 )

@@ -311,7 +311,7 @@ class CraneInfo(SystemInfo):
     # (docs/tuning.md): CMA-ES on a 4-knot schedule with small steps and a population of
     # 24, fresh training scenarios every generation and step (a fixed batch overfit) but
     # for the 8 of the generation before that split its population most, then Adam on 16
-    # knots.
+    # knots; the first half of the run on a 6 s horizon (more generations in the budget).
     tune_defaults = {
         "n_train": 64,
         "resample": True,
@@ -324,6 +324,7 @@ class CraneInfo(SystemInfo):
         "lr": 0.03,
         "smooth": 0.0,
         "revert": 2,
+        "warm_T": 6.0,
     }
     ranges = {
         "p0": (-1.5, 1.5),
