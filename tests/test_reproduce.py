@@ -5,15 +5,14 @@ from __future__ import annotations
 import csv
 import math
 
-import numpy as np
 import pytest
 
 from bsmc_jax import (
     BSMC,
     LQR,
     SMC,
-    Gains,
     GainsFile,
+    ScheduledGains,
     paper_scenario,
     save_gains_file,
     simulate,
@@ -27,10 +26,19 @@ pytestmark = pytest.mark.slow  # CLI subprocesses and tuning runs
 SHORT = ["--T", "3", "--dt", "0.01"]
 
 
+#: The tuned controller's file holds a schedule on |θ| (a constant file is its one-knot case).
+TUNED = ScheduledGains(
+    "theta",
+    knots=[0.0, 0.35, 0.7],
+    eta=[[3.0, 4.0, 5.0, 5.0], [3.5, 4.0, 5.0, 5.5], [4.0, 4.5, 5.0, 6.0]],
+    gamma=[[0.01] * 4, [0.012] * 4, [0.015] * 4],
+)
+
+
 @pytest.fixture(scope="module")
 def reproduced(tmp_path_factory):
     d = tmp_path_factory.mktemp("rep")
-    gains = GainsFile(gains=Gains(eta=[3.0, 4.0, 5.0, 5.0], gamma=[0.01] * 4), u_max=30.0)
+    gains = GainsFile(gains=TUNED, u_max=30.0)
     save_gains_file(d / "tuned.json", gains)
     rc = main(["reproduce", "--outdir", str(d / "out"), "--gains", str(d / "tuned.json"), *SHORT])
     return d / "out", rc
@@ -50,7 +58,7 @@ def test_table_values_equal_the_metrics_of_the_same_runs(reproduced):
     out, _ = reproduced
     rows = {r["specification"]: r for r in csv.DictReader((out / "table2.csv").open())}
     scen = paper_scenario(0.5)
-    tuned = BSMC(gains=Gains(eta=np.array([3.0, 4.0, 5.0, 5.0]), gamma=np.full(4, 0.01)))
+    tuned = BSMC(gains=TUNED)
     for name, ctrl, u_max in (
         ("bsmc_table1", BSMC(), math.inf),
         ("bsmc_tuned", tuned, 30.0),

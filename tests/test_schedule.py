@@ -214,6 +214,26 @@ def test_bad_schedule_files_are_one_line_status_2_nothing_written(
     assert sorted(p.name for p in tmp_path.iterdir()) == before
 
 
+def test_bsmc_simulate_runs_a_scheduled_file(tmp_path, monkeypatch):
+    """A schedule whose rows are all equal simulates as its constant gains, bit for bit (the
+    law's identity above); one whose rows differ is read as a schedule and changes the run."""
+    monkeypatch.chdir(tmp_path)
+    const = Gains(eta=[3.0, 4.0, 5.0, 5.0], gamma=[0.01] * 4)
+    knots = [0.0, 0.35, 0.7]
+    flat = ScheduledGains.constant(const, "theta", knots)
+    steep = ScheduledGains("theta", knots=knots, eta=[[3.0, 4, 5, 5], [4, 5, 6, 6], [6, 7, 8, 8]],
+                           gamma=[[0.01] * 4] * 3)  # fmt: skip
+    runs = {}
+    for name, gains in (("const", const), ("flat", flat), ("steep", steep)):
+        save_gains_file(tmp_path / f"{name}.json", GainsFile(gains=gains))
+        argv = ["simulate", "--gains", f"{name}.json", "--T", "0.5", "--dt", "0.01",
+                "--out", f"{name}.csv"]  # fmt: skip
+        assert main(argv) == 0
+        runs[name] = (tmp_path / f"{name}.csv").read_text()
+    assert runs["flat"] == runs["const"]
+    assert runs["steep"] != runs["const"]
+
+
 class _Quadratic:
     """A stand-in for the tuner's batched objective with a known minimum ``z*``."""
 
