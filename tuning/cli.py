@@ -572,15 +572,10 @@ def check(args: argparse.Namespace, S) -> _Prepared:
         raise BadInput("--hard-keep needs --resample (a fixed batch keeps every scenario)")
     warm_T = args.warm_start if args.warm_start != 0 else None
     if warm_T is not None and not cli.given(args, "--warm-start"):
-        # A system's default gives way to a horizon or step it does not fit.
-        from bsmc_jax.sim.limits import num_steps
+        from .config import warm_start_problem
 
-        try:
-            num_steps(warm_T, args.dt)
-            fits = warm_T < args.T
-        except ValueError:
-            fits = False
-        warm_T = warm_T if fits else None
+        if warm_start_problem(warm_T, args.T, args.dt):
+            warm_T = None  # a system's default gives way to a horizon or step it does not fit
     hybrid_knots = args.hybrid_knots
     if not cli.given(args, "--hybrid-knots"):
         hybrid_knots = min(hybrid_knots, args.knots)  # a default coarser than --knots

@@ -100,6 +100,18 @@ class Objective:
         return "mean" if self.aggregate == "mean" else f"cvar:{self.alpha:g}"
 
 
+def warm_start_problem(warm_T: float, T: float, dt: float) -> str | None:
+    """Why a warm start on the horizon ``warm_T`` does not fit a run of ``T`` at steps of
+    ``dt`` (a one-line message), or ``None`` when it does."""
+    if not (0 < warm_T < T):
+        return f"the warm-start horizon must be > 0 and shorter than T = {T:g} s, got {warm_T:g} s"
+    try:
+        num_steps(warm_T, dt)
+    except ValueError as e:
+        return f"warm start: {e}"
+    return None
+
+
 class TuneError(ValueError):
     """An impossible tuning setting or an unusable checkpoint; the message names it."""
 
@@ -260,15 +272,9 @@ class TuneConfig:
                     f"warm_fraction must be in (0, 0.7] (the full horizon gets at least 30 % "
                     f"of the run), got {self.warm_fraction}"
                 )
-            if not (0 < self.warm_T < self.T):
-                raise TuneError(
-                    f"the warm-start horizon must be > 0 and shorter than T = {self.T:g} s, "
-                    f"got {self.warm_T:g} s"
-                )
-            try:
-                num_steps(self.warm_T, self.dt)
-            except ValueError as e:
-                raise TuneError(f"warm start: {e}") from None
+            problem = warm_start_problem(self.warm_T, self.T, self.dt)
+            if problem:
+                raise TuneError(problem)
         if not isinstance(self.patience, int) or self.patience < 0:
             raise TuneError(f"patience must be an integer >= 0, got {self.patience!r}")
         if not (isinstance(self.hybrid_split, (int, float)) and 0 < self.hybrid_split < 1):
