@@ -103,7 +103,9 @@ def test_tune_writes_a_gains_file_whose_metrics_bsmc_batch_reproduces(tmp_path, 
 def test_a_warm_start_is_named_in_the_header(tmp_path, capsys):
     """The first line names both horizons when ``--warm-start`` shortens the first half."""
     out = tmp_path / "g.json"
-    args = [*TINY, "--method", "gradient", "--knots", "1", "--warm-start", "1", "--out", str(out)]
+    # (CMA-ES: forward programs only, quicker to compile than a gradient's)
+    args = [*TINY, "--method", "cmaes", "--popsize", "4", "--knots", "1", "--warm-start", "1",
+            "--out", str(out)]  # fmt: skip
     assert main(["tune", *args]) == 0
     first = capsys.readouterr().out.splitlines()[0]
     assert "scenarios, T = 3 s (1 s for the first 50% of the run), dt = 0.01 s" in first, first
