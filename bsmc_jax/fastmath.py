@@ -112,8 +112,44 @@ def _sincos(x: Array, K: _Kernel) -> tuple[Array, Array]:
     simplify ``0·x`` for floats, since it is not 0 for ``x = ±∞``.
     """
     sin, cos = _sincos_parts(x, K)
-    pair = jax.lax.complex(cos, sin) / (1.0 + 0.0 * x)
-    return jnp.imag(pair), jnp.real(pair)
+    cos, sin = _pair_once(cos, sin)
+    return sin, cos
+
+
+def _pair_once(a: Array, b: Array) -> tuple[Array, Array]:
+    """``(a, b)`` unchanged, as one complex division by exactly 1: XLA's CPU fusion then
+    computes both once, in one kernel, instead of copying their chains of cheap operations
+    into every kernel that reads them. Exact for finite ``a``, ``b`` (a zero may lose its
+    sign: −0 comes back as 0); if either is ±∞ or NaN, both come back non-finite (NaN or
+    ±∞: ``0·∞`` is NaN)."""
+    pair = jax.lax.complex(a, b) / (1.0 + 0.0 * a)
+    return jnp.real(pair), jnp.imag(pair)
+
+
+@jax.custom_jvp
+def computed_once(a: ArrayLike, b: ArrayLike) -> tuple[Array, Array]:
+    """``(a, b)`` unchanged (bit for bit, when finite), computed once in a compiled program.
+
+    XLA's CPU fusion copies a chain of cheap operations (additions, multiplications,
+    selects) into every kernel that reads its result. Passing two values through this
+    function makes them the outputs of one kernel instead (:func:`_pair_once`); the closed
+    loop uses it for the accelerations of each RK4 stage, which every later stage and the
+    state update read. Its derivative is the identity, so automatic differentiation adds
+    nothing to a gradient's program. Finite values come back bit for bit, except that −0
+    may come back as 0; if either value is ±∞ or NaN, both come back non-finite (as a
+    divergence check needs). Inputs that are not both float32 or both float64 arrays of one
+    shape pass through unchanged."""
+    a, b = jnp.asarray(a), jnp.asarray(b)
+    if not (jnp.issubdtype(a.dtype, jnp.floating) and a.dtype == b.dtype and a.shape == b.shape):
+        return a, b
+    if a.dtype not in (jnp.float32, jnp.float64):
+        return a, b
+    return _pair_once(a, b)
+
+
+@computed_once.defjvp
+def _computed_once_jvp(primals, tangents):
+    return computed_once(*primals), tuple(tangents)
 
 
 def _sincos_parts(x: Array, K: _Kernel) -> tuple[Array, Array]:

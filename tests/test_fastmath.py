@@ -148,16 +148,84 @@ def test_each_sincos_is_computed_once_in_a_compiled_step(monkeypatch):
     """XLA's CPU fusion copies a cheap polynomial into every kernel that reads it; the module
     ends each sincos in a (complex) division, which it does not copy, so a step's sincos calls
     are evaluated at most once each (XLA may merge two calls on one argument). The teeth:
-    without that division XLA evaluates them several times over."""
+    without that division, and without the same division on the RK4 stages' accelerations
+    (``computed_once``), XLA evaluates them several times over."""
     calls, reductions = _argument_reductions_in_a_step()
     assert 0 < reductions <= calls
     monkeypatch.setattr(fm, "_sincos", fm._sincos_parts)
+    # (the stages' accelerations too: computed once, they already keep most copies out)
+    monkeypatch.setattr(fm, "computed_once", lambda a, b: (a, b))
     jax.clear_caches()
     try:
         assert _argument_reductions_in_a_step()[1] > 2 * calls
     finally:
         monkeypatch.undo()
         jax.clear_caches()
+
+
+def _one_step_multiplies(system_name: str) -> int:
+    """Multiplications in the compiled program of one sampled closed-loop step, batched."""
+    from bsmc_jax import BSMC, Limits, ScenarioRanges, get_system, sample_scenarios
+    from bsmc_jax.sim.loop import closed_loop, scenario_features
+
+    plant = get_system(system_name)
+    scen = sample_scenarios(jax.random.key(0), 64, ScenarioRanges(plant))
+
+    def one_step(sc):
+        init, step, _ = closed_loop(
+            BSMC.for_system(plant), sc, plant, Limits(), dt=1e-3, mode="sampled",
+            features=scenario_features(scen),
+        )  # fmt: skip
+        return step(init, 0)[0].x
+
+    return jax.jit(jax.vmap(one_step)).lower(scen).compile().as_text().count(" multiply(")
+
+
+@pytest.mark.slow
+def test_each_stage_acceleration_is_computed_once_in_a_compiled_step(monkeypatch):
+    """The loop passes each RK4 stage's two accelerations through ``computed_once``; without
+    it XLA copies their computation into every later stage's kernels (measured: 947 against
+    569 multiplications in one cart-pendulum step)."""
+    once = _one_step_multiplies("cart-pole")
+    monkeypatch.setattr(fm, "computed_once", lambda a, b: (a, b))
+    jax.clear_caches()
+    try:
+        assert once < 0.75 * _one_step_multiplies("cart-pole")
+    finally:
+        monkeypatch.undo()
+        jax.clear_caches()
+
+
+@pytest.mark.parametrize("dtype", ["float64", "float32"])
+def test_computed_once_returns_its_inputs_and_differentiates_as_the_identity(dtype):
+    """Bit for bit the inputs when finite; a non-finite first value makes both NaN; the
+    derivative is the identity (forward and reverse); other dtypes pass through."""
+    a = jnp.asarray(RNG.standard_normal(4096) * 10.0 ** RNG.uniform(-30, 30, 4096), dtype)
+    b = jnp.asarray(RNG.standard_normal(4096) * 10.0 ** RNG.uniform(-30, 30, 4096), dtype)
+    got = jax.jit(fm.computed_once)(a, b)
+    np.testing.assert_array_equal(np.asarray(got[0]), np.asarray(a))
+    np.testing.assert_array_equal(np.asarray(got[1]), np.asarray(b))
+    z = jnp.asarray([0.0, -0.0], dtype)  # zeros stay zeros (the sign of −0 is not kept)
+    assert all(np.all(np.asarray(v) == 0.0) for v in fm.computed_once(z, z))
+    values = [1.0, np.inf, -np.inf, np.nan]
+    pairs = np.asarray([(p, q) for p in values for q in values], dtype)
+    x, y = fm.computed_once(jnp.asarray(pairs[:, 0]), jnp.asarray(pairs[:, 1]))
+    finite = np.all(np.isfinite(pairs), axis=1)  # a non-finite pair comes back non-finite
+    assert np.array_equal(np.isfinite(np.asarray(x)), finite)
+    assert np.array_equal(np.isfinite(np.asarray(y)), finite)
+
+    def f(a, b):
+        p, q = fm.computed_once(a * a, jnp.sin(b))
+        return 3.0 * p + q * q
+
+    a0, b0 = jnp.asarray(0.7, dtype), jnp.asarray(-1.3, dtype)
+    want = (6.0 * a0, 2.0 * jnp.sin(b0) * jnp.cos(b0))
+    for g, w in zip(jax.grad(f, argnums=(0, 1))(a0, b0), want, strict=True):
+        assert float(g) == pytest.approx(float(w), rel=1e-6 if dtype == "float32" else 1e-15)
+    _, t = jax.jvp(lambda a, b: fm.computed_once(a, b), (a0, b0), (jnp.ones_like(a0), 2.0 * jnp.ones_like(b0)))
+    assert float(t[0]) == 1.0 and float(t[1]) == 2.0
+    ints = fm.computed_once(jnp.arange(3), jnp.arange(3))
+    assert ints[0].dtype == jnp.arange(3).dtype
 
 
 @pytest.mark.parametrize("dtype", ["float64", "float32"])

@@ -19,6 +19,7 @@ import numpy as np
 from jax import Array
 from jax.ad_checkpoint import checkpoint_name
 
+from .. import fastmath as fm
 from ..control.bsmc import ControlOutput
 from ..systems import CartPole, System
 from ..systems.base import all_finite
@@ -269,8 +270,18 @@ def closed_loop(
     def rates(x: tuple, u: Array, t: Array, cos_waves: Array) -> tuple:
         force, d2, d4 = scenario.forcing(t, cos_waves)
         if features.deltas:
-            return jax.lax.unstack(true_plant.dynamics(x, u + force, d2, d4))
-        return jax.lax.unstack(true_plant.dynamics(x, u + force))
+            k = jax.lax.unstack(true_plant.dynamics(x, u + force, d2, d4))
+        else:
+            k = jax.lax.unstack(true_plant.dynamics(x, u + force))
+        # The stage's two accelerations (components 1 and 3 of a state (q1, q̇1, q2, q̇2)) are
+        # read by every later stage and by the new state; left alone, XLA's fusion copies
+        # their whole computation into each of those kernels (measured: 1 559 -> 1 118
+        # multiplications in the compiled cart-pendulum chunk, the results bit for bit the
+        # same). docs/performance.md, lever 10.
+        if mode == "sampled" and len(k) == 4:  # (continuous mode: no gain measured)
+            a1, a2 = fm.computed_once(k[1], k[3])
+            k = (k[0], a1, k[2], a2)
+        return k
 
     components = getattr(controller, "takes_components", False)
     # The law is rematerialised on its own, inside the step's own checkpoint: in reverse mode
