@@ -222,7 +222,8 @@ def test_computed_once_returns_its_inputs_and_differentiates_as_the_identity(dty
     want = (6.0 * a0, 2.0 * jnp.sin(b0) * jnp.cos(b0))
     for g, w in zip(jax.grad(f, argnums=(0, 1))(a0, b0), want, strict=True):
         assert float(g) == pytest.approx(float(w), rel=1e-6 if dtype == "float32" else 1e-15)
-    _, t = jax.jvp(lambda a, b: fm.computed_once(a, b), (a0, b0), (jnp.ones_like(a0), 2.0 * jnp.ones_like(b0)))
+    one = jnp.ones_like(a0)
+    _, t = jax.jvp(fm.computed_once, (a0, b0), (one, 2.0 * one))
     assert float(t[0]) == 1.0 and float(t[1]) == 2.0
     ints = fm.computed_once(jnp.arange(3), jnp.arange(3))
     assert ints[0].dtype == jnp.arange(3).dtype
