@@ -140,9 +140,7 @@ def computed_once(a: ArrayLike, b: ArrayLike) -> tuple[Array, Array]:
     divergence check needs). Inputs that are not both float32 or both float64 arrays of one
     shape pass through unchanged."""
     a, b = jnp.asarray(a), jnp.asarray(b)
-    if not (jnp.issubdtype(a.dtype, jnp.floating) and a.dtype == b.dtype and a.shape == b.shape):
-        return a, b
-    if a.dtype not in (jnp.float32, jnp.float64):
+    if a.dtype not in (jnp.float32, jnp.float64) or (b.dtype, b.shape) != (a.dtype, a.shape):
         return a, b
     return _pair_once(a, b)
 
