@@ -104,12 +104,11 @@ def _sincos(x: Array, K: _Kernel) -> tuple[Array, Array]:
     this whole reduction and both polynomials) into every kernel that reads its result, but
     never copies a division. Left to it, a sampled cart-pendulum step (RK4 plant, law, checks,
     metrics) reduced its 5 sincos arguments 36 times and compiled to 3 422 arithmetic
-    operations per scenario-step. The pair therefore leaves as one complex division,
-    ``(cos x + i sin x) / (1 + 0·x + 0i)``: 5 reductions, 1 689 operations, the same values
-    bit for bit (the divisor is exactly 1 for finite ``x``; for ``x = ±∞`` or NaN it is NaN, as
-    sin and cos are). A real division of each value would also be computed once but makes
-    two kernels, one for each, that both reduce the argument (12 reductions). XLA does not
-    simplify ``0·x`` for floats, since it is not 0 for ``x = ±∞``.
+    operations per scenario-step. The pair therefore leaves through :func:`_pair_once`, one
+    complex division ``(cos x + i sin x) / (1 + 0·cos x)``: 5 reductions, 1 689 operations,
+    the same values bit for bit (for ``x = ±∞`` or NaN both are NaN, as sin and cos are). A
+    real division of each value would also be computed once but makes two kernels, one for
+    each, that both reduce the argument (12 reductions).
     """
     sin, cos = _sincos_parts(x, K)
     cos, sin = _pair_once(cos, sin)
@@ -122,7 +121,7 @@ def _pair_once(a: Array, b: Array) -> tuple[Array, Array]:
     into every kernel that reads them. Exact for finite ``a``, ``b`` (a zero may lose its
     sign: −0 comes back as 0); if either is ±∞ or NaN, both come back non-finite (NaN or
     ±∞: ``0·∞`` is NaN)."""
-    pair = jax.lax.complex(a, b) / (1.0 + 0.0 * a)
+    pair = jax.lax.complex(a, b) / (1.0 + 0.0 * a)  # XLA keeps 0·a: it is NaN for a = ±∞
     return jnp.real(pair), jnp.imag(pair)
 
 

@@ -113,21 +113,29 @@ def test_float64_kernels_use_no_library_calls():
     assert " sine(" in plain and " log(" in plain
 
 
-def _argument_reductions_in_a_step() -> tuple[int, int]:
-    """``(sincos calls, argument reductions)`` of one vmapped closed-loop step of the
-    cart-pendulum (RK4 plant, law, checks), before and after XLA: each sincos call is one
-    ``round`` in the traced program and one ``round-nearest-even`` per evaluation compiled."""
-    from bsmc_jax import BSMC, CartPole, Limits, ScenarioRanges, sample_scenarios
+def _one_step(system_name: str = "cart-pole"):
+    """One sampled closed-loop step (RK4 plant, law, checks) of ``system_name``, vmapped over
+    64 sampled scenarios: ``(function, scenarios)``."""
+    from bsmc_jax import BSMC, Limits, ScenarioRanges, get_system, sample_scenarios
     from bsmc_jax.sim.loop import closed_loop, scenario_features
 
-    plant = CartPole()
+    plant = get_system(system_name)
     scen = sample_scenarios(jax.random.key(0), 64, ScenarioRanges(plant))
 
     def one_step(sc):
         init, step, _ = closed_loop(
-            BSMC(), sc, plant, Limits(), dt=1e-3, mode="sampled", features=scenario_features(scen)
-        )
+            BSMC.for_system(plant), sc, plant, Limits(), dt=1e-3, mode="sampled",
+            features=scenario_features(scen),
+        )  # fmt: skip
         return step(init, 0)[0].x
+
+    return jax.vmap(one_step), scen
+
+
+def _argument_reductions_in_a_step() -> tuple[int, int]:
+    """``(sincos calls, argument reductions)`` of one cart-pendulum step (:func:`_one_step`),
+    before and after XLA: each sincos call is one ``round`` in the traced program and one
+    ``round-nearest-even`` per evaluation compiled."""
 
     def rounds(jaxpr) -> int:  # every call site's sub-programs counted again
         n = 0
@@ -137,7 +145,7 @@ def _argument_reductions_in_a_step() -> tuple[int, int]:
                 n += rounds(sub)
         return n
 
-    f = jax.vmap(one_step)
+    f, scen = _one_step()
     calls = rounds(jax.make_jaxpr(f)(scen).jaxpr)
     hlo = jax.jit(f).lower(scen).compile().as_text()
     return calls, hlo.count(" round-nearest-even(")
@@ -164,21 +172,9 @@ def test_each_sincos_is_computed_once_in_a_compiled_step(monkeypatch):
 
 
 def _one_step_multiplies(system_name: str) -> int:
-    """Multiplications in the compiled program of one sampled closed-loop step, batched."""
-    from bsmc_jax import BSMC, Limits, ScenarioRanges, get_system, sample_scenarios
-    from bsmc_jax.sim.loop import closed_loop, scenario_features
-
-    plant = get_system(system_name)
-    scen = sample_scenarios(jax.random.key(0), 64, ScenarioRanges(plant))
-
-    def one_step(sc):
-        init, step, _ = closed_loop(
-            BSMC.for_system(plant), sc, plant, Limits(), dt=1e-3, mode="sampled",
-            features=scenario_features(scen),
-        )  # fmt: skip
-        return step(init, 0)[0].x
-
-    return jax.jit(jax.vmap(one_step)).lower(scen).compile().as_text().count(" multiply(")
+    """Multiplications in the compiled program of :func:`_one_step`."""
+    f, scen = _one_step(system_name)
+    return jax.jit(f).lower(scen).compile().as_text().count(" multiply(")
 
 
 @pytest.mark.slow
@@ -198,7 +194,7 @@ def test_each_stage_acceleration_is_computed_once_in_a_compiled_step(monkeypatch
 
 @pytest.mark.parametrize("dtype", ["float64", "float32"])
 def test_computed_once_returns_its_inputs_and_differentiates_as_the_identity(dtype):
-    """Bit for bit the inputs when finite; a non-finite first value makes both NaN; the
+    """Bit for bit the inputs when finite; a non-finite pair comes back non-finite; the
     derivative is the identity (forward and reverse); other dtypes pass through."""
     a = jnp.asarray(RNG.standard_normal(4096) * 10.0 ** RNG.uniform(-30, 30, 4096), dtype)
     b = jnp.asarray(RNG.standard_normal(4096) * 10.0 ** RNG.uniform(-30, 30, 4096), dtype)
