@@ -13,6 +13,11 @@ The rows run interleaved, ``--repeats`` times each, and the medians are printed 
 difference to the row before (the part's own cost). ``--law ad`` forces the generic
 automatic-differentiation law instead of the system's generated one.
 
+XLA's CPU runtime runs the independent kernels of one program concurrently, so on a machine
+with an idle core this one-device program borrows it; ``bsmc batch`` runs one device per
+core, with no core idle. For one core's cost, pin the script:
+``taskset -c 1 python experiments/step_profile.py``.
+
 Usage: ``python experiments/step_profile.py [--dtype float64] [--B 1000] [--T 2]``
 """
 
@@ -125,7 +130,8 @@ def main() -> None:
             jax.block_until_ready(c(scen))
             times[name].append(time.perf_counter() - t0)
     print(
-        f"\nmachine: {platform.node()} ({platform.machine()}, {os.cpu_count()} cores), "
+        f"\nmachine: {platform.node()} ({platform.machine()}, {os.cpu_count()} cores, "
+        f"{len(os.sched_getaffinity(0))} of them for this process), "
         f"JAX {jax.__version__}, {jax.devices()[0].platform}, one device, {args.dtype}, "
         f"{system.name}, B = {args.B}, T = {args.T} s, dt = {dt} s, law {args.law}, "
         f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}"
