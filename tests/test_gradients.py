@@ -31,9 +31,21 @@ def test_gain_gradient_matches_central_differences(variant):
     value, grad = vg(theta0)
     f = lambda theta: vg(theta)[0]  # noqa: E731  (the differences reuse the one compiled program)
     h = 1e-5
-    eye = jnp.eye(8)
-    fd = jnp.array([(f(theta0 + h * e) - f(theta0 - h * e)) / (2 * h) for e in eye])
-    fd, grad = np.asarray(fd), np.asarray(grad)
+    points = [theta0 + s * h * e for e in jnp.eye(8) for s in (1.0, -1.0)]
+
+    def costs() -> np.ndarray:
+        return np.array([float(f(p)) for p in points]).reshape(8, 2)
+
+    c = costs()
+    fd, grad = (c[:, 0] - c[:, 1]) / (2 * h), np.asarray(grad)
     assert np.all(np.isfinite(grad)) and float(value) > 0
     rel = np.abs(grad - fd) / np.maximum(np.abs(fd), 1e-3 * np.max(np.abs(fd)))
-    assert np.max(rel) <= 1e-5, (rel, grad, fd)
+    if np.max(rel) > 1e-5:
+        # Say whether the one compiled program gives the same costs a second time (a run of
+        # the whole suite once failed here with some costs far off; alone it passes).
+        again = costs()
+        same = "the same" if np.array_equal(c, again) else f"different: {again.tolist()}"
+        raise AssertionError(
+            f"rel {rel}, grad {grad}, fd {fd}; costs at theta0 ± h·e_i {c.tolist()}, "
+            f"value {float(value)!r}; evaluated again: {same}"
+        )
