@@ -7,7 +7,8 @@ and one Adam update, compiled ahead and timed after a warm-up step. Each tree ru
 process of its own, the trees alternating round by round so that load on a shared machine
 hits them alike; the script prints every run, the medians over rounds and their ratios to the
 first tree. XLA is given one CPU device per core in every process (what ``bsmc tune`` does
-today; a tree whose tuner does not shard its batch runs on one of them).
+today; a tree whose tuner does not shard its batch runs on one of them) and, as every
+command does, each loop compiled as one function (``BSMC_CPU_LOOPS=0`` for XLA's default).
 
 Compare with the tuner of an earlier commit:
 
@@ -28,6 +29,8 @@ import statistics
 from pathlib import Path
 
 from bench_ab import run_in_tree
+
+from bsmc_jax.cli.common import configure_cpu_loops
 
 # Runs inside each tree's own process; uses only the tuner API every version has had.
 _ONE = r"""
@@ -57,6 +60,7 @@ print(json.dumps({"median_s": statistics.median(times), "min_s": min(times),
 
 
 def one(tree: Path, knots: int, steps: int) -> dict:
+    configure_cpu_loops()  # as bsmc tune does (BSMC_CPU_LOOPS=0: XLA's default loops)
     flags = os.environ.get("XLA_FLAGS", "")
     if "xla_force_host_platform_device_count" not in flags:
         flags = f"{flags} --xla_force_host_platform_device_count={os.cpu_count()}".strip()

@@ -4,6 +4,8 @@ import os
 
 import jax
 
+from bsmc_jax.cli.common import configure_cpu_loops
+
 jax.config.update("jax_enable_x64", True)
 
 # In-process CLI calls (bsmc_jax._cli.main) must not write JAX's compilation cache into the
@@ -14,6 +16,11 @@ os.environ.setdefault("BSMC_CACHE_DIR", "off")
 # would run (and compile) sharded programs. Subprocesses inherit it; the tests of the
 # device count and of sharding set their own (tests/test_host_devices.py).
 os.environ.setdefault("BSMC_HOST_DEVICES", "1")
+# Each loop compiled as one function, as every CLI command asks XLA for by default (set
+# before JAX starts its backend; `BSMC_CPU_LOOPS=0` in the environment runs the suite with
+# XLA's default instead). Subprocesses inherit it through $XLA_FLAGS; the tests that compare
+# the two settings set their own (tests/test_host_devices.py).
+configure_cpu_loops()
 
 
 # The longest modules first (seconds on the 2-core development machine, summed per module):

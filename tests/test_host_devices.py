@@ -92,17 +92,22 @@ def test_bad_device_count_is_one_line_status_2(monkeypatch, capsys):
 LOOP_OPTION = "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold"
 
 
-def test_loop_option_is_opt_in_and_added_unless_backend_options_are_given(monkeypatch):
+def test_loop_option_is_on_unless_turned_off_or_backend_options_are_given(monkeypatch, capsys):
     monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_foo")
-    monkeypatch.delenv("BSMC_CPU_LOOPS", raising=False)
+    monkeypatch.setenv("BSMC_CPU_LOOPS", "0")
     assert not configure_cpu_loops() and os.environ["XLA_FLAGS"] == "--xla_cpu_foo"
-    monkeypatch.setenv("BSMC_CPU_LOOPS", "1")
+    monkeypatch.delenv("BSMC_CPU_LOOPS")
     assert configure_cpu_loops()
     assert os.environ["XLA_FLAGS"] == f"--xla_cpu_foo {LOOP_OPTION}={LOOP_BYTES}"
     assert not configure_cpu_loops()
     assert os.environ["XLA_FLAGS"] == f"--xla_cpu_foo {LOOP_OPTION}={LOOP_BYTES}"
     monkeypatch.setenv("XLA_FLAGS", f"{LOOP_OPTION}=1024")
+    monkeypatch.setenv("BSMC_CPU_LOOPS", "1")
     assert not configure_cpu_loops() and os.environ["XLA_FLAGS"] == f"{LOOP_OPTION}=1024"
+    monkeypatch.setenv("BSMC_CPU_LOOPS", "yes")
+    assert main(["simulate", "--T", "0.1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["bsmc: error: $BSMC_CPU_LOOPS must be 0 or 1, got 'yes'"]
 
 
 def _assert_same_metrics(got: dict, want: dict) -> None:
@@ -114,9 +119,10 @@ def _assert_same_metrics(got: dict, want: dict) -> None:
                 assert got["metrics"][key][k] == pytest.approx(v, rel=1e-12, abs=1e-15), key
 
 
-def _batch(tmp_path, name, devices=None, loops=False):
+def _batch(tmp_path, name, devices=None, loops=True):
     """``bsmc batch`` on ``devices`` host devices in a subprocess, or (``None``) in this
-    process, which has one device."""
+    process, which has one device; ``loops=False``: with XLA's default loops
+    (``$BSMC_CPU_LOOPS=0``)."""
     out, summary = tmp_path / f"{name}.csv", tmp_path / f"{name}.json"
     args = ["batch", "--n", "7", "--T", "1", "--dt", "0.01", "--chunk", "4",
             "--out", str(out), "--summary", str(summary)]  # fmt: skip
@@ -125,8 +131,8 @@ def _batch(tmp_path, name, devices=None, loops=False):
         return out.read_text(), json.loads(summary.read_text())
     env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "BSMC_CPU_LOOPS")}
     env |= {"BSMC_HOST_DEVICES": str(devices), "BSMC_CACHE_DIR": "off"}
-    if loops:
-        env["BSMC_CPU_LOOPS"] = "1"
+    if not loops:
+        env["BSMC_CPU_LOOPS"] = "0"
     res = subprocess.run([sys.executable, "-m", "bsmc_jax", *args], capture_output=True,
                          text=True, env=env, timeout=300)  # fmt: skip
     assert res.returncode == 0, res.stderr
@@ -134,16 +140,17 @@ def _batch(tmp_path, name, devices=None, loops=False):
 
 
 @pytest.mark.slow
-def test_cli_batch_on_two_host_devices_or_with_each_loop_one_function_equals_one(tmp_path):
+def test_cli_batch_on_two_host_devices_or_with_xla_default_loops_equals_one(tmp_path):
     csv2, s2 = _batch(tmp_path, "two", 2)
     csv1, s1 = _batch(tmp_path, "one")  # this process: one device
     assert len(s2["settings"]["devices"]) == 2 and len(s1["settings"]["devices"]) == 1
     assert csv2 == csv1  # written to 10 significant digits
     # The two programs are compiled for other per-device shapes, so the last bits may differ.
     _assert_same_metrics(s2, s1)
-    # $BSMC_CPU_LOOPS=1 (each loop compiled as one function): the same metrics, and the
-    # option does act (the program holds the loop as one small call).
-    csv_c, s_c = _batch(tmp_path, "loops", 1, loops=True)
+    # Each loop compiled as one function (the default, and this process's) or XLA's default
+    # ($BSMC_CPU_LOOPS=0): the same metrics; the option does act, by default (the program
+    # holds the loop as one small call) and not with 0.
+    csv_c, s_c = _batch(tmp_path, "kernels", 1, loops=False)
     assert csv_c == csv1
     _assert_same_metrics(s_c, s1)
     code = textwrap.dedent(
@@ -155,11 +162,12 @@ def test_cli_batch_on_two_host_devices_or_with_each_loop_one_function_equals_one
         print("xla_cpu_small_call" in f.lower(jnp.ones(1000)).compile().as_text())
         """
     )
-    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"} | {"BSMC_CPU_LOOPS": "1"}
-    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
-                         timeout=300)  # fmt: skip
-    assert res.returncode == 0, res.stderr[-3000:]
-    assert res.stdout.strip() == "True"
+    base = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "BSMC_CPU_LOOPS")}
+    for env, want in ((base, "True"), (base | {"BSMC_CPU_LOOPS": "0"}, "False")):
+        res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                             env=env, timeout=300)  # fmt: skip
+        assert res.returncode == 0, res.stderr[-3000:]
+        assert res.stdout.strip() == want
 
 
 @pytest.mark.slow

@@ -308,28 +308,31 @@ def configure_cpu_vector_width(cpuinfo: str = "/proc/cpuinfo") -> int | None:
     return 512
 
 
-#: Set to ``1`` to have :func:`configure_cpu_loops` act (off by default).
+#: Set to ``0`` to keep XLA's default (each loop step a series of kernel calls).
 CPU_LOOPS_ENV = "BSMC_CPU_LOOPS"
 
 
 def configure_cpu_loops() -> bool:
-    """With ``$BSMC_CPU_LOOPS=1``, let XLA's CPU backend compile each simulation loop as one
-    function, before JAX starts.
+    """Let XLA's CPU backend compile each simulation loop as one function, before JAX
+    starts (the CLI's default; ``$BSMC_CPU_LOOPS=0`` turns it off).
 
     By default XLA:CPU runs a loop whose iteration moves more than about a kilobyte as one
     kernel call per fused operation and step, each dispatched by its runtime; a step of the
     closed loop is 50–230 of them, and at the tuner's batches (32–256 scenarios) dispatch
     costs about as much as the arithmetic. Raising the option's byte limit to
     :data:`LOOP_BYTES` makes the loop one compiled function (measured speed-ups in
-    ``docs/performance.md``). Options already given in ``$XLA_FLAGS``'s
-    ``--xla_backend_extra_options`` are left alone. Returns whether the option was set.
+    ``docs/performance.md``, lever 8: ``bsmc batch --n 10000 --T 40`` 1.05–1.15× and one
+    default tuning step 1.17–1.6× on an AVX2 machine). Options already given in
+    ``$XLA_FLAGS``'s ``--xla_backend_extra_options`` are left alone. Returns whether the
+    option was set.
 
-    Off by default: in one of two runs of the test suite with it on,
-    ``tests/test_gradients.py`` (a gradient against central differences) failed with
-    forward costs far off in some evaluations, and passed alone and in the next run; the
-    cause was not found, so the option stays an explicit choice.
+    Raises:
+        BadInput: ``$BSMC_CPU_LOOPS`` is neither ``0`` nor ``1``.
     """
-    if os.environ.get(CPU_LOOPS_ENV) != "1":
+    text = os.environ.get(CPU_LOOPS_ENV, "1")
+    if text not in ("0", "1"):
+        raise BadInput(f"${CPU_LOOPS_ENV} must be 0 or 1, got {text!r}")
+    if text == "0":
         return False
     flags = os.environ.get("XLA_FLAGS", "")
     if _BACKEND_OPTIONS_FLAG in flags:

@@ -109,7 +109,7 @@ class ScheduledGains:
         # Offsets from the first knot's gains: a schedule whose rows are all equal gives
         # exactly those gains (Σ w = 1 holds only to rounding).
         # A product and a sum, not a matrix product: a dot inside a loop keeps XLA's CPU
-        # backend from compiling the loop as one function ($BSMC_CPU_LOOPS=1; the tuning
+        # backend from compiling the loop as one function (the CLI's default; the tuning
         # step at 16 knots ran 1.6x slower with the dot; bsmc_jax.cli.common).
         w = w[:, None]
         return Gains(
