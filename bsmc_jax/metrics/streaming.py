@@ -122,6 +122,48 @@ def _acc_update(
     )
 
 
+def _acc_update_current(
+    acc: SignalAccumulator, restart: Array, t: Array, t_next: Array, e: Array, b_abs: Array
+) -> SignalAccumulator:
+    """:func:`_acc_update` of a window that holds every sample from its first on, which
+    ``restart`` (a scalar) begins afresh at this sample: the same values as a fresh
+    accumulator (:func:`_acc_init`) updated with it."""
+    start = restart | ~acc.started
+    nan = jnp.asarray(jnp.nan, e.dtype)
+
+    def prev(field, init):
+        return jnp.where(start, init, field)
+
+    a = jnp.abs(e)
+    e_a = jnp.where(start, e, acc.e_a)
+    abs_ea = jnp.abs(e_a)
+    band = jnp.where(start, jnp.maximum(0.02 * a, b_abs), acc.band)
+    new_peak = a > prev(acc.P, -1.0)
+    opp = (e * jnp.sign(e_a) < 0) & (a > prev(acc.opp, -1.0))
+    t_in90, t_in10 = prev(acc.t_in90, nan), prev(acc.t_in10, nan)
+    out = a > band
+    return SignalAccumulator(
+        started=jnp.ones_like(acc.started),
+        e_a=e_a,
+        t_a=jnp.where(start, t, acc.t_a),
+        band=band,
+        e_max=jnp.where(start, e, jnp.maximum(acc.e_max, e)),
+        e_min=jnp.where(start, e, jnp.minimum(acc.e_min, e)),
+        P=jnp.where(new_peak, a, prev(acc.P, -1.0)),
+        t_P=jnp.where(new_peak, t, prev(acc.t_P, nan)),
+        t_in90=jnp.where(jnp.isnan(t_in90) & (a <= 0.9 * abs_ea), t, t_in90),
+        t_in10=jnp.where(jnp.isnan(t_in10) & (a <= 0.1 * abs_ea), t, t_in10),
+        opp=jnp.where(opp, a, prev(acc.opp, -1.0)),
+        t_opp=jnp.where(opp, t, prev(acc.t_opp, nan)),
+        settle=Settling(
+            any_out=~start & acc.settle.any_out | out,
+            t_after_out=jnp.where(out, t_next, prev(acc.settle.t_after_out, nan)),
+            last_out=out,
+            lse=None,
+        ),
+    )
+
+
 def _acc_finish(
     acc: SignalAccumulator, t_rest10: Array, t_rest90: Array
 ) -> tuple[SignalMetrics, Array]:
@@ -150,9 +192,20 @@ def _acc_finish(
 
 
 class _Streams(NamedTuple):
-    """Accumulators: every window × every output, and the input's."""
+    """Accumulators of one run.
 
-    signals: SignalAccumulator
+    The transient window (``t < t_on``) and the disturbance window (``t ≥ t_on``) split the
+    run in two, so one accumulator per output, ``shape``, serves both: the transient
+    window's until the first sample at or after ``t_on``, which starts it afresh for the
+    disturbance window. Each step thus updates every output once for those two windows,
+    without a window mask, instead of twice. The transient window's final values are
+    recovered after the scan by re-simulating the one segment in which it ended, from
+    ``before``: ``shape`` at that segment's start (kept once per segment, not per step)."""
+
+    shape: SignalAccumulator  # the current window's (transient, then disturbance)
+    disturbed: Array  # whether the disturbance window has begun
+    before: SignalAccumulator  # shape at the start of the last segment begun before it
+    recovery: SignalAccumulator  # t ≥ t_off: the settling time's fields only
     u: InputAccumulator
 
 
@@ -201,17 +254,35 @@ def stream_metrics(
     n_out = len(outputs)
     bands = settling_bands(plant, bands)
     K = _WINDOWS * n_out  # accumulators, window-major
-    b_abs = jnp.asarray(bands * _WINDOWS, dtype)
     n_rise = 2 * n_out  # the transient and disturbance windows need rise times
+
+    b_out = jnp.asarray(bands, dtype)
+    fresh = _acc_init(dtype, n_out, n_out)
+
+    def outputs_of(smp: Sample) -> Array:
+        return jnp.stack([smp.x[o.state] for o in outputs])
 
     def observe(streams: _Streams, smp: Sample, i: Array, applied: Array) -> _Streams:
         t_next = (i + 1).astype(dtype) * dt
-        w = jnp.repeat(_windows(scenario, smp.t), n_out)
-        e = jnp.tile(jnp.stack([smp.x[o.state] for o in outputs]), _WINDOWS)
-        signals = _acc_update(streams.signals, w, smp.t, t_next, e, b_abs)
-        return _Streams(signals=signals, u=input_update(streams.u, smp.u, dt, applied, i == 0))
+        e = outputs_of(smp)
+        on = smp.t >= scenario.t_on
+        in_recovery = jnp.broadcast_to(smp.t >= scenario.t_off, (n_out,))
+        return streams._replace(
+            shape=_acc_update_current(
+                streams.shape, on & ~streams.disturbed, smp.t, t_next, e, b_out
+            ),
+            disturbed=streams.disturbed | on,
+            recovery=_acc_update(streams.recovery, in_recovery, smp.t, t_next, e, b_out),
+            u=input_update(streams.u, smp.u, dt, applied, i == 0),
+        )
 
-    streams0 = _Streams(signals=_acc_init(dtype, K, n_rise), u=input_init(dtype))
+    streams0 = _Streams(
+        shape=fresh,
+        disturbed=jnp.array(False),
+        before=fresh,
+        recovery=_acc_init(dtype, n_out, 0),
+        u=input_init(dtype),
+    )
     C = max(1, math.ceil(n / N_SEGMENTS))
     n_full, rem = divmod(n, C)
 
@@ -220,23 +291,56 @@ def stream_metrics(
         carry, smp = step(carry, i)
         return (carry, observe(streams, smp, i, jnp.array(True))), None
 
+    def begin_segment(state):
+        """The state with ``before`` kept, and the segment's record: its checkpoint, whether
+        the disturbance window had begun, and the current window's running peaks."""
+        carry, streams = state
+        d = streams.disturbed
+        before = jax.tree.map(lambda b, c: jnp.where(d, b, c), streams.before, streams.shape)
+        return (carry, streams._replace(before=before)), (carry, d, streams.shape.P)
+
     def segment(state, j):
-        peaks = state[1].signals.P[:n_rise]
+        state, record = begin_segment(state)
         new_state, _ = jax.lax.scan(plain_step, state, j * C + jnp.arange(C))
-        return new_state, (state[0], peaks)
+        return new_state, record
 
     # Whole segments, then the shorter last one (if any): no per-step masking.
-    state, (checkpoints, seg_peaks) = jax.lax.scan(segment, (init, streams0), jnp.arange(n_full))
+    state, records = jax.lax.scan(segment, (init, streams0), jnp.arange(n_full))
     if rem:
-        last_peaks = state[1].signals.P[:n_rise]
-        checkpoints = jax.tree.map(
-            lambda a, b: jnp.concatenate([a, b[None]]), checkpoints, state[0]
-        )
-        seg_peaks = jnp.concatenate([seg_peaks, last_peaks[None]])
+        state, last = begin_segment(state)
+        records = jax.tree.map(lambda a, b: jnp.concatenate([a, b[None]]), records, last)
         state, _ = jax.lax.scan(plain_step, state, n_full * C + jnp.arange(rem))
+    checkpoints, seg_disturbed, seg_P = records
     carry, streams = state
     final = sample_at(carry, jnp.asarray(n))
     streams = observe(streams, final, jnp.asarray(n), jnp.array(False))
+
+    # The transient window's accumulator where it ended: the segment from `before`, its
+    # samples before t_on only.
+    j_end = jnp.maximum(jnp.sum(~seg_disturbed) - 1, 0)
+
+    def transient_step(state, m):
+        c, acc = state
+        i = j_end * C + m
+        c_new, smp = step(c, i)
+        t_next = (i + 1).astype(dtype) * dt
+        new = _acc_update_current(acc, jnp.array(False), smp.t, t_next, outputs_of(smp), b_out)
+        keep = (i < n) & (smp.t < scenario.t_on)
+        return (c_new, jax.tree.map(lambda a, b: jnp.where(keep, a, b), new, acc)), None
+
+    start = jax.tree.map(lambda a: a[j_end], checkpoints)
+    (_, ended), _ = jax.lax.scan(transient_step, (start, streams.before), jnp.arange(C))
+    d = streams.disturbed
+    transient = jax.tree.map(lambda a, b: jnp.where(d, a, b), ended, streams.shape)
+    disturbance = jax.tree.map(lambda a, b: jnp.where(d, a, b), streams.shape, fresh)
+    signals = jax.tree.map(lambda *a: jnp.concatenate(a), transient, disturbance, streams.recovery)
+    seg_peaks = jnp.concatenate(
+        [
+            jnp.where(seg_disturbed[:, None], transient.P, seg_P),
+            jnp.where(seg_disturbed[:, None], seg_P, -1.0),
+        ],
+        axis=1,
+    )
     state_of = jnp.asarray([o.state for o in outputs])
 
     def first_crossing(k: Array, level: Array) -> Array:
@@ -258,13 +362,13 @@ def stream_metrics(
         (_, found), _ = jax.lax.scan(body, (start, jnp.asarray(jnp.nan, dtype)), jnp.arange(C))
         return jnp.where(jnp.isnan(found), final.t, found)
 
-    peaks = streams.signals.P[:n_rise]
+    peaks = signals.P[:n_rise]
     ks = jnp.arange(n_rise)
     levels = jnp.concatenate([0.1 * peaks, 0.9 * peaks])
     crossings = jax.vmap(first_crossing)(jnp.concatenate([ks, ks]), levels)
     t10, t90 = crossings[:n_rise], crossings[n_rise:]
 
-    shaped, settling = _acc_finish(streams.signals, t10, t90)
+    shaped, settling = _acc_finish(signals, t10, t90)
     sig = [jax.tree.map(lambda v, k=k: v[k], shaped) for k in range(n_rise)]
     metrics = TrajectoryMetrics(
         names=tuple(o.name for o in outputs),
@@ -280,7 +384,7 @@ def stream_metrics(
         singular=is_singular(carry, limits),
         min_abs_coeff=carry.min_abs_coeff,
         max_abs_u_demand=carry.max_abs_u_demand,
-        recovery_window=streams.signals.started[2 * n_out],
+        recovery_window=signals.started[2 * n_out],
         status=final_status(carry, limits),
         bound=carry.bound,
     )
