@@ -92,75 +92,52 @@ def _acc_init(dtype, K: int, R: int) -> SignalAccumulator:
 
 
 def _acc_update(
-    acc: SignalAccumulator, w: Array, t: Array, t_next: Array, e: Array, b_abs: Array
+    acc: SignalAccumulator,
+    w: Array,
+    restart: Array,
+    t: Array,
+    t_next: Array,
+    e: Array,
+    b_abs: Array,
 ) -> SignalAccumulator:
-    start = w & ~acc.started
+    """Fold in one sample: ``e`` (``(K,)``, one per pair) at ``t``, followed by ``t_next``,
+    for the pairs whose window holds it (``w``); a pair with ``restart`` begins afresh at
+    this sample (the values a fresh :func:`_acc_init` would take from it)."""
+    start = w & (restart | ~acc.started)
     e_a = jnp.where(start, e, acc.e_a)
     a = jnp.abs(e)
     band = jnp.where(start, jnp.maximum(0.02 * a, b_abs), acc.band)
-    # The first R pairs (transient and disturbance windows) also track their shape.
+    # The first R pairs also track their shape.
     R = acc.P.shape[0]
-    wr, er, ar, e_ar = w[:R], e[:R], a[:R], e_a[:R]
+    wr, er, ar, e_ar, sr = w[:R], e[:R], a[:R], e_a[:R], start[:R]
+    nan = jnp.asarray(jnp.nan, e.dtype)
+
+    def prev(field, fresh):
+        return jnp.where(sr, fresh, field)
+
+    P, opp_prev = prev(acc.P, -1.0), prev(acc.opp, -1.0)
+    t_in90, t_in10 = prev(acc.t_in90, nan), prev(acc.t_in10, nan)
     abs_ea = jnp.abs(e_ar)
-    new_peak = wr & (ar > acc.P)
-    opp = wr & (er * jnp.sign(e_ar) < 0) & (ar > acc.opp)
-    nan = jnp.isnan
+    new_peak = wr & (ar > P)
+    opp = wr & (er * jnp.sign(e_ar) < 0) & (ar > opp_prev)
+    settle = acc.settle
+    settle = settle._replace(
+        any_out=settle.any_out & ~start, t_after_out=jnp.where(start, nan, settle.t_after_out)
+    )
     return SignalAccumulator(
         started=acc.started | w,
         e_a=e_a,
         t_a=jnp.where(start, t, acc.t_a),
         band=band,
-        e_max=jnp.where(wr, jnp.maximum(acc.e_max, er), acc.e_max),
-        e_min=jnp.where(wr, jnp.minimum(acc.e_min, er), acc.e_min),
-        P=jnp.where(new_peak, ar, acc.P),
-        t_P=jnp.where(new_peak, t, acc.t_P),
-        t_in90=jnp.where(wr & nan(acc.t_in90) & (ar <= 0.9 * abs_ea), t, acc.t_in90),
-        t_in10=jnp.where(wr & nan(acc.t_in10) & (ar <= 0.1 * abs_ea), t, acc.t_in10),
-        opp=jnp.where(opp, ar, acc.opp),
-        t_opp=jnp.where(opp, t, acc.t_opp),
-        settle=settling_update(acc.settle, w, t_next, a, band),
-    )
-
-
-def _acc_update_current(
-    acc: SignalAccumulator, restart: Array, t: Array, t_next: Array, e: Array, b_abs: Array
-) -> SignalAccumulator:
-    """:func:`_acc_update` of a window that holds every sample from its first on, which
-    ``restart`` (a scalar) begins afresh at this sample: the same values as a fresh
-    accumulator (:func:`_acc_init`) updated with it."""
-    start = restart | ~acc.started
-    nan = jnp.asarray(jnp.nan, e.dtype)
-
-    def prev(field, init):
-        return jnp.where(start, init, field)
-
-    a = jnp.abs(e)
-    e_a = jnp.where(start, e, acc.e_a)
-    abs_ea = jnp.abs(e_a)
-    band = jnp.where(start, jnp.maximum(0.02 * a, b_abs), acc.band)
-    new_peak = a > prev(acc.P, -1.0)
-    opp = (e * jnp.sign(e_a) < 0) & (a > prev(acc.opp, -1.0))
-    t_in90, t_in10 = prev(acc.t_in90, nan), prev(acc.t_in10, nan)
-    out = a > band
-    return SignalAccumulator(
-        started=jnp.ones_like(acc.started),
-        e_a=e_a,
-        t_a=jnp.where(start, t, acc.t_a),
-        band=band,
-        e_max=jnp.where(start, e, jnp.maximum(acc.e_max, e)),
-        e_min=jnp.where(start, e, jnp.minimum(acc.e_min, e)),
-        P=jnp.where(new_peak, a, prev(acc.P, -1.0)),
+        e_max=jnp.where(wr, jnp.maximum(prev(acc.e_max, -jnp.inf), er), acc.e_max),
+        e_min=jnp.where(wr, jnp.minimum(prev(acc.e_min, jnp.inf), er), acc.e_min),
+        P=jnp.where(new_peak, ar, P),
         t_P=jnp.where(new_peak, t, prev(acc.t_P, nan)),
-        t_in90=jnp.where(jnp.isnan(t_in90) & (a <= 0.9 * abs_ea), t, t_in90),
-        t_in10=jnp.where(jnp.isnan(t_in10) & (a <= 0.1 * abs_ea), t, t_in10),
-        opp=jnp.where(opp, a, prev(acc.opp, -1.0)),
+        t_in90=jnp.where(wr & jnp.isnan(t_in90) & (ar <= 0.9 * abs_ea), t, t_in90),
+        t_in10=jnp.where(wr & jnp.isnan(t_in10) & (ar <= 0.1 * abs_ea), t, t_in10),
+        opp=jnp.where(opp, ar, opp_prev),
         t_opp=jnp.where(opp, t, prev(acc.t_opp, nan)),
-        settle=Settling(
-            any_out=~start & acc.settle.any_out | out,
-            t_after_out=jnp.where(out, t_next, prev(acc.settle.t_after_out, nan)),
-            last_out=out,
-            lse=None,
-        ),
+        settle=settling_update(settle, w, t_next, a, band),
     )
 
 
@@ -195,18 +172,23 @@ class _Streams(NamedTuple):
     """Accumulators of one run.
 
     The transient window (``t < t_on``) and the disturbance window (``t ≥ t_on``) split the
-    run in two, so one accumulator per output, ``shape``, serves both: the transient
-    window's until the first sample at or after ``t_on``, which starts it afresh for the
-    disturbance window. Each step thus updates every output once for those two windows,
-    without a window mask, instead of twice. The transient window's final values are
-    recovered after the scan by re-simulating the one segment in which it ended, from
-    ``before``: ``shape`` at that segment's start (kept once per segment, not per step)."""
+    run in two, so one (window, output) pair per output serves both: the transient
+    window's until the first sample at or after ``t_on``, which restarts it for the
+    disturbance window. Each step thus folds every output in once for those two windows
+    instead of twice. ``acc`` holds those ``outputs`` pairs, then the recovery window's
+    (settling fields only). The transient window's final values are recovered after the
+    scan by re-simulating the one segment in which it ended, from ``before``: ``acc`` at that
+    segment's start (kept once per segment, not per step)."""
 
-    shape: SignalAccumulator  # the current window's (transient, then disturbance)
+    acc: SignalAccumulator
     disturbed: Array  # whether the disturbance window has begun
-    before: SignalAccumulator  # shape at the start of the last segment begun before it
-    recovery: SignalAccumulator  # t ≥ t_off: the settling time's fields only
+    before: SignalAccumulator  # acc at the start of the last segment begun before it
     u: InputAccumulator
+
+
+#: The fields of :class:`SignalAccumulator` held for every pair; the others only for the
+#: pairs that track their shape.
+_EVERY_PAIR = ("started", "e_a", "t_a", "band", "settle")
 
 
 def _windows(scenario, t: Array) -> Array:
@@ -256,33 +238,28 @@ def stream_metrics(
     K = _WINDOWS * n_out  # accumulators, window-major
     n_rise = 2 * n_out  # the transient and disturbance windows need rise times
 
-    b_out = jnp.asarray(bands, dtype)
-    fresh = _acc_init(dtype, n_out, n_out)
+    b2 = jnp.asarray(bands * 2, dtype)
+    every = jnp.ones((n_out,), bool)
+    never = jnp.zeros((n_out,), bool)
 
-    def outputs_of(smp: Sample) -> Array:
-        return jnp.stack([smp.x[o.state] for o in outputs])
+    def fold(acc, smp: Sample, i: Array, in_shape: Array, restart: Array, in_recovery: Array):
+        t_next = (i + 1).astype(dtype) * dt
+        e = jnp.tile(jnp.stack([smp.x[o.state] for o in outputs]), 2)
+        w = jnp.concatenate([in_shape, jnp.broadcast_to(in_recovery, (n_out,))])
+        restart = jnp.concatenate([jnp.broadcast_to(restart, (n_out,)), never])
+        return _acc_update(acc, w, restart, smp.t, t_next, e, b2)
 
     def observe(streams: _Streams, smp: Sample, i: Array, applied: Array) -> _Streams:
-        t_next = (i + 1).astype(dtype) * dt
-        e = outputs_of(smp)
         on = smp.t >= scenario.t_on
-        in_recovery = jnp.broadcast_to(smp.t >= scenario.t_off, (n_out,))
+        restart = on & ~streams.disturbed
         return streams._replace(
-            shape=_acc_update_current(
-                streams.shape, on & ~streams.disturbed, smp.t, t_next, e, b_out
-            ),
+            acc=fold(streams.acc, smp, i, every, restart, smp.t >= scenario.t_off),
             disturbed=streams.disturbed | on,
-            recovery=_acc_update(streams.recovery, in_recovery, smp.t, t_next, e, b_out),
             u=input_update(streams.u, smp.u, dt, applied, i == 0),
         )
 
-    streams0 = _Streams(
-        shape=fresh,
-        disturbed=jnp.array(False),
-        before=fresh,
-        recovery=_acc_init(dtype, n_out, 0),
-        u=input_init(dtype),
-    )
+    acc0 = _acc_init(dtype, 2 * n_out, n_out)
+    streams0 = _Streams(acc=acc0, disturbed=jnp.array(False), before=acc0, u=input_init(dtype))
     C = max(1, math.ceil(n / N_SEGMENTS))
     n_full, rem = divmod(n, C)
 
@@ -296,8 +273,8 @@ def stream_metrics(
         the disturbance window had begun, and the current window's running peaks."""
         carry, streams = state
         d = streams.disturbed
-        before = jax.tree.map(lambda b, c: jnp.where(d, b, c), streams.before, streams.shape)
-        return (carry, streams._replace(before=before)), (carry, d, streams.shape.P)
+        before = jax.tree.map(lambda b, c: jnp.where(d, b, c), streams.before, streams.acc)
+        return (carry, streams._replace(before=before)), (carry, d, streams.acc.P)
 
     def segment(state, j):
         state, record = begin_segment(state)
@@ -315,28 +292,43 @@ def stream_metrics(
     final = sample_at(carry, jnp.asarray(n))
     streams = observe(streams, final, jnp.asarray(n), jnp.array(False))
 
-    # The transient window's accumulator where it ended: the segment from `before`, its
-    # samples before t_on only.
+    # The transient window's pairs where it ended: the segment from `before`, its samples
+    # before t_on only.
     j_end = jnp.maximum(jnp.sum(~seg_disturbed) - 1, 0)
 
     def transient_step(state, m):
         c, acc = state
         i = j_end * C + m
         c_new, smp = step(c, i)
-        t_next = (i + 1).astype(dtype) * dt
-        new = _acc_update_current(acc, jnp.array(False), smp.t, t_next, outputs_of(smp), b_out)
-        keep = (i < n) & (smp.t < scenario.t_on)
-        return (c_new, jax.tree.map(lambda a, b: jnp.where(keep, a, b), new, acc)), None
+        in_transient = jnp.broadcast_to((i < n) & (smp.t < scenario.t_on), (n_out,))
+        no = jnp.array(False)
+        return (c_new, fold(acc, smp, i, in_transient, no, no)), None
 
     start = jax.tree.map(lambda a: a[j_end], checkpoints)
     (_, ended), _ = jax.lax.scan(transient_step, (start, streams.before), jnp.arange(C))
-    d = streams.disturbed
-    transient = jax.tree.map(lambda a, b: jnp.where(d, a, b), ended, streams.shape)
-    disturbance = jax.tree.map(lambda a, b: jnp.where(d, a, b), streams.shape, fresh)
-    signals = jax.tree.map(lambda *a: jnp.concatenate(a), transient, disturbance, streams.recovery)
+    d, acc = streams.disturbed, streams.acc
+    fresh = _acc_init(dtype, n_out, n_out)
+
+    def windows(v_ended, v, v_fresh, every_pair):
+        """One field of every (window, output) pair, window-major."""
+        cur = v[:n_out]
+        parts = [jnp.where(d, v_ended[:n_out], cur), jnp.where(d, cur, v_fresh)]
+        return jnp.concatenate(parts + [v[n_out:]] if every_pair else parts)
+
+    signals = SignalAccumulator(
+        **{
+            name: jax.tree.map(
+                lambda a, b, c, e=name in _EVERY_PAIR: windows(a, b, c, e),
+                getattr(ended, name),
+                getattr(acc, name),
+                getattr(fresh, name),
+            )
+            for name in SignalAccumulator._fields
+        }
+    )
     seg_peaks = jnp.concatenate(
         [
-            jnp.where(seg_disturbed[:, None], transient.P, seg_P),
+            jnp.where(seg_disturbed[:, None], signals.P[:n_out], seg_P),
             jnp.where(seg_disturbed[:, None], seg_P, -1.0),
         ],
         axis=1,
