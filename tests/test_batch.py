@@ -175,3 +175,35 @@ def test_default_chunks_are_balanced_and_waste_little_padding():
             assert n_chunks * c - B < n_dev * n_chunks, (B, n_dev, c)  # padding per chunk < n_dev
     # An explicit chunk is kept (rounded up to a multiple of the devices).
     assert chunk_size(10_000, 2, 1_001) == 1_002 and chunk_size(500, 2, 1_000) == 500
+
+
+def test_transient_window_ending_anywhere_is_recovered_exactly():
+    """The transient and disturbance windows share their running quantities, and the
+    transient window's final values come from re-simulating the segment it ended in: check
+    it where that segment is the first (t_on = 0, a disturbance from the start), the last
+    (t_on ≥ T: no disturbance window), the shorter last one (N not a multiple of the segment
+    length), on a segment boundary and just before one, and with t_off = t_on, against the
+    metrics of each stored trajectory."""
+    T1, dt = 1.013, 1e-3  # 1 013 steps: segments of 8, the last one 5 steps long
+    sc = sample_scenarios(jax.random.key(3), 7, RANGES)
+    t_on = np.array([0.0, 5.0, 0.5, T1, 0.016, 0.0159999, 0.999])
+    t_off = np.maximum(np.asarray(sc.t_off), t_on)
+    t_off[1], t_off[2] = 6.0, 0.5
+    sc = dataclasses.replace(sc, t_on=jnp.asarray(t_on), t_off=jnp.asarray(t_off))
+    batch = simulate_batch(BSMC(), sc, T=T1, dt=dt, chunk=8)
+    got = metric_columns(batch.metrics)
+    for i in range(7):
+        one = jax.tree.map(lambda a, i=i: a[i], sc)
+        ref = metric_columns(
+            jax.tree.map(
+                lambda a: np.asarray(a)[None],
+                trajectory_metrics(simulate(BSMC(), one, T=T1, dt=dt), one),
+            )
+        )
+        for name, values in got.items():
+            np.testing.assert_allclose(
+                values[i], ref[name][0], rtol=1e-10, atol=1e-12, err_msg=f"t_on {t_on[i]}: {name}"
+            )
+    # The windows were as intended: no transient window at t_on = 0, no disturbance one at 5 s.
+    assert np.isnan(got["cart.overshoot"][0]) and not np.isnan(got["cart_disturbance.overshoot"][0])
+    assert not np.isnan(got["cart.overshoot"][1]) and np.isnan(got["cart_disturbance.overshoot"][1])

@@ -7,6 +7,14 @@ peak every ``C`` steps (``C ≈ N / 128``). After the scan, the first sample wit
 ``|e| ≥ c·P`` lies in the one segment whose starting running peak is below ``c·P`` and whose
 end is not; that segment alone is re-simulated from its checkpoint. The result is exactly the
 metric of the stored trajectory, for about 6 % more steps and 128 checkpoints of memory.
+
+The transient window (``t < t_on``) and the disturbance window (``t ≥ t_on``) split the run
+in two, so the scan keeps one set of running quantities per output for both (see
+:class:`_Streams`) and recovers the transient window's final values by re-simulating the one
+segment in which it ended (one more segment per run). In float64 every metric checked came
+out bit for bit as with one set per window; in float32 the re-simulated segment may round a
+value differently in the last places (seen: 1 of 300 crane scenarios, one undershoot,
+2·10⁻⁷ relative), as the rise time's re-simulation may.
 """
 
 from __future__ import annotations
