@@ -49,10 +49,13 @@ _WINDOWS = 3
 class SignalAccumulator(NamedTuple):
     """Running state of :func:`signal_metrics` for every (window, output) pair at once.
 
-    The fields a settling time needs have shape ``(K,)``, ``K = 3 × outputs``, window-major;
-    the others (extremes, peaks, rise and peak times) shape ``(R,)``, ``R = 2 × outputs``: the
-    recovery window reports only its settling time, so nothing else is carried for it. One
-    fused update per field per step, whatever the number of outputs and windows."""
+    The fields a settling time needs have shape ``(K,)``, the others (extremes, peaks, rise
+    and peak times) shape ``(R,)``, ``R ≤ K``: the last ``K − R`` pairs (the recovery
+    window's) report only a settling time, so nothing else is carried for them. In the scan
+    ``K = 2 × outputs`` (the current window's pairs, then the recovery window's) and
+    ``R = outputs`` (see :class:`_Streams`); the metrics read all three windows, window-major
+    (``K = 3 × outputs``, ``R = 2 × outputs``). One fused update per field per step, whatever
+    the number of outputs and windows."""
 
     started: Array
     e_a: Array
