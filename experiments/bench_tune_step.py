@@ -60,7 +60,6 @@ print(json.dumps({"median_s": statistics.median(times), "min_s": min(times),
 
 
 def one(tree: Path, knots: int, steps: int) -> dict:
-    configure_cpu_loops()  # as bsmc tune does (BSMC_CPU_LOOPS=0: XLA's default loops)
     flags = os.environ.get("XLA_FLAGS", "")
     if "xla_force_host_platform_device_count" not in flags:
         flags = f"{flags} --xla_force_host_platform_device_count={os.cpu_count()}".strip()
@@ -75,6 +74,7 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--steps", type=int, default=12, help="timed steps per process")
     args = ap.parse_args()
+    configure_cpu_loops()  # as bsmc tune does (BSMC_CPU_LOOPS=0: XLA's default loops)
     runs = [(tree, k) for k in args.knots for tree in args.trees]
     med: dict[tuple, list[float]] = {r: [] for r in runs}
     print(
