@@ -21,6 +21,7 @@ from bsmc_jax import (
     summarize,
     trajectory_metrics,
 )
+from bsmc_jax.metrics.streaming import segment_length
 
 T, DT = 12.0, 1e-2
 RANGES = ScenarioRanges(t_on=(3.0, 6.0), duration=(1.0, 3.0), p0=(-0.02, 0.02))
@@ -184,9 +185,12 @@ def test_transient_window_ending_anywhere_is_recovered_exactly():
     (t_on ≥ T: no disturbance window), the shorter last one (N not a multiple of the segment
     length), on a segment boundary and just before one, and with t_off = t_on, against the
     metrics of each stored trajectory."""
-    T1, dt = 1.013, 1e-3  # 1 013 steps: segments of 8, the last one 5 steps long
+    T1, dt = 1.013, 1e-3
+    C = segment_length(1013, 2)  # 1 013 steps: segments of C, the last one shorter
+    assert 1013 % C and C > 2, C
+    edge, last = 2 * C * dt, (1013 // C * C + 1) * dt  # a segment boundary; in the last one
     sc = sample_scenarios(jax.random.key(3), 7, RANGES)
-    t_on = np.array([0.0, 5.0, 0.5, T1, 0.016, 0.0159999, 0.999])
+    t_on = np.array([0.0, 5.0, 0.5, T1, edge, edge - 1e-7, last])
     t_off = np.maximum(np.asarray(sc.t_off), t_on)
     t_off[1], t_off[2] = 6.0, 0.5
     sc = dataclasses.replace(sc, t_on=jnp.asarray(t_on), t_off=jnp.asarray(t_off))

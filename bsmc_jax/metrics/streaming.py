@@ -3,10 +3,11 @@
 Everything in :func:`~bsmc_jax.signal_metrics` is a running quantity except the start-at-rest
 rise time, whose thresholds ``0.1 P`` and ``0.9 P`` depend on the window's final peak ``P``.
 For it the scan stores a checkpoint of the closed-loop carry and of each window's running
-peak every ``C`` steps (``C ≈ N / 128``). After the scan, the first sample with
-``|e| ≥ c·P`` lies in the one segment whose starting running peak is below ``c·P`` and whose
-end is not; that segment alone is re-simulated from its checkpoint. The result is exactly the
-metric of the stored trajectory, for about 6 % more steps and 128 checkpoints of memory.
+peak every ``C`` steps (:func:`segment_length`: ``C ≈ √(N / 6)`` for two outputs, at most
+``MAX_SEGMENTS`` segments). After the scan, the first sample with ``|e| ≥ c·P`` lies in the
+one segment whose starting running peak is below ``c·P`` and whose end is not; that segment
+alone is re-simulated from its checkpoint. The result is exactly the metric of the stored
+trajectory, for a few per cent more steps and one checkpoint per segment of memory.
 
 The transient window (``t < t_on``) and the disturbance window (``t ≥ t_on``) split the run
 in two, so the scan keeps one set of running quantities per output for both (see
@@ -39,11 +40,29 @@ from .accumulators import (
 )
 from .signal import SignalMetrics, TrajectoryMetrics, settling_bands
 
-#: Target number of checkpoint segments per run.
-N_SEGMENTS = 128
+#: At most this many checkpoint segments per run: each keeps one closed-loop carry per
+#: scenario (cart-pendulum, B = 2 000 in float64: about 0.2 MB per segment).
+MAX_SEGMENTS = 512
+
+#: What the start of one segment costs, in steps of the scan: fitted to the float32 batch's
+#: throughput at N = 4 000 for C = 4, 8, 16 and 32 (B = 10 000, two devices).
+_SEGMENT_START_STEPS = 1.5
 
 #: Windows, in the order of the accumulators: transient, disturbance, recovery.
 _WINDOWS = 3
+
+
+def segment_length(n: int, n_out: int) -> int:
+    """Steps per checkpoint segment of an ``n``-step run of a system with ``n_out`` outputs.
+
+    After the scan, ``1 + 4 n_out`` segments are re-simulated (the transient window's end, and
+    two rise-time thresholds in each of two windows per output), ``(1 + 4 n_out) C`` steps in
+    all, while each of the ``n / C`` segment starts costs about ``_SEGMENT_START_STEPS`` steps.
+    Their sum is least at ``C = √(1.5 n / (1 + 4 n_out))``: for two outputs 82 steps at
+    ``N = 40 000`` (488 segments; 128 segments of 313 steps ran 7 % slower in float32) and
+    26 at ``N = 4 000``. At most :data:`MAX_SEGMENTS` segments, to bound the memory."""
+    c = math.ceil(math.sqrt(_SEGMENT_START_STEPS * n / (1 + 4 * n_out)))
+    return max(1, c, math.ceil(n / MAX_SEGMENTS))
 
 
 class SignalAccumulator(NamedTuple):
@@ -271,7 +290,7 @@ def stream_metrics(
 
     acc0 = _acc_init(dtype, 2 * n_out, n_out)
     streams0 = _Streams(acc=acc0, disturbed=jnp.array(False), before=acc0, u=input_init(dtype))
-    C = max(1, math.ceil(n / N_SEGMENTS))
+    C = segment_length(n, n_out)
     n_full, rem = divmod(n, C)
 
     def plain_step(state, i):
