@@ -178,6 +178,36 @@ def test_default_chunks_are_balanced_and_waste_little_padding():
     assert chunk_size(10_000, 2, 1_001) == 1_002 and chunk_size(500, 2, 1_000) == 500
 
 
+@pytest.mark.parametrize("T1", [0.05, 0.6, 3.0])
+def test_first_times_found_after_the_scan_equal_the_stored_trajectorys(T1):
+    """Rise and peak times are found after the scan, each in the one segment re-simulated from
+    its checkpoint: check them against the metrics of each stored trajectory where the
+    response is still rising at the end (the peak is the final sample), where a displaced
+    start never changes sign or never falls to 10 % (NaN), and where it does."""
+    dt = 1e-3
+    rng = ScenarioRanges(t_on=(0.0, 1.0), duration=(0.2, 1.0), p0=(-0.05, 0.05))
+    sc = sample_scenarios(jax.random.key(11), 8, rng)
+    got = metric_columns(simulate_batch(BSMC(), sc, T=T1, dt=dt).metrics)
+    for i in range(8):
+        one = jax.tree.map(lambda a, i=i: a[i], sc)
+        ref = metric_columns(
+            jax.tree.map(
+                lambda a: np.asarray(a)[None],
+                trajectory_metrics(simulate(BSMC(), one, T=T1, dt=dt), one),
+            )
+        )
+        for name, values in got.items():
+            np.testing.assert_allclose(
+                values[i], ref[name][0], rtol=1e-10, atol=1e-12, err_msg=f"T {T1}: {name}"
+            )
+    peaks = np.concatenate([got[f"{o}.peak_time"] for o in ("pendulum", "cart")])
+    rises = np.concatenate([got[f"{o}.rise_time"] for o in ("pendulum", "cart")])
+    assert np.any(np.isnan(peaks)) and np.any(np.isfinite(peaks))
+    assert np.any(np.isnan(rises)) and np.any(np.isfinite(rises))
+    if T1 == 0.05:  # the cart, at rest at first, still moving away at the end
+        assert np.any(np.isclose(got["cart.peak_time"], T1, rtol=0, atol=1e-12))
+
+
 def test_transient_window_ending_anywhere_is_recovered_exactly():
     """The transient and disturbance windows share their running quantities, and the
     transient window's final values come from re-simulating the segment it ended in: check

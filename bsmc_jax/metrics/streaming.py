@@ -1,13 +1,18 @@
 """Metrics computed while the scan runs, with O(1) memory per scenario.
 
-Everything in :func:`~bsmc_jax.signal_metrics` is a running quantity except the start-at-rest
-rise time, whose thresholds ``0.1 P`` and ``0.9 P`` depend on the window's final peak ``P``.
-For it the scan stores a checkpoint of the closed-loop carry and of each window's running
-peak every ``C`` steps (:func:`segment_length`: ``C ≈ √(N / 6)`` for two outputs, at most
-``MAX_SEGMENTS`` segments). After the scan, the first sample with ``|e| ≥ c·P`` lies in the
-one segment whose starting running peak is below ``c·P`` and whose end is not; that segment
-alone is re-simulated from its checkpoint. The result is exactly the metric of the stored
-trajectory, for a few per cent more steps and one checkpoint per segment of memory.
+The metrics of :func:`~bsmc_jax.signal_metrics` are running quantities (extremes, peak,
+band, settling) and first times: when ``|e|`` first reaches ``0.1 P``, ``0.9 P`` or ``P``
+(a start at rest), first falls to ``0.9 |e_a|`` or ``0.1 |e_a|``, or first reaches the
+largest excursion opposite to ``e_a`` (a displaced start). The start-at-rest thresholds
+depend on the window's final peak ``P``, and a running first time costs the scan a few
+operations per step, so the scan finds none of them: it keeps a checkpoint of the closed-loop
+carry and of each window's running peak, least ``|e|`` and opposite excursion every ``C``
+steps (:func:`segment_length`: ``C ≈ √(N / 9)`` for two outputs, at most ``MAX_SEGMENTS``
+segments). After the scan the first sample with ``|e| ≥ level`` lies in the one segment
+whose starting running peak is below the level and whose end is not (likewise for the
+others); that segment alone is re-simulated from its checkpoint, three per (window, output)
+pair, for the three times its kind of start needs. The result is exactly the metric of the
+stored trajectory, for a few per cent more steps and one checkpoint per segment of memory.
 
 The transient window (``t < t_on``) and the disturbance window (``t ≥ t_on``) split the run
 in two, so the scan keeps one set of running quantities per output for both (see
@@ -41,40 +46,58 @@ from .accumulators import (
 from .signal import SignalMetrics, TrajectoryMetrics, settling_bands
 
 #: At most this many checkpoint segments per run: each keeps one closed-loop carry per
-#: scenario (cart-pendulum, B = 2 000 in float64: about 0.2 MB per segment).
+#: scenario and six running values (cart-pendulum, B = 2 000 in float64: about 0.3 MB per
+#: segment).
 MAX_SEGMENTS = 512
 
 #: What the start of one segment costs, in steps of the scan: fitted to the float32 batch's
-#: throughput at N = 4 000 for C = 4, 8, 16 and 32 (B = 10 000, two devices).
+#: throughput at N = 4 000 for C = 4, 8, 16 and 32 (B = 10 000, two devices). With 13
+#: re-simulated segments, C = 8, 16, 22, 40, 64 gave 1.74, 1.86, 2.01, 1.94, 1.89·10⁷
+#: scenario-steps/s: the least cost is where this value puts it (C = 22).
 _SEGMENT_START_STEPS = 1.5
 
 #: Windows, in the order of the accumulators: transient, disturbance, recovery.
 _WINDOWS = 3
 
+#: Kinds of first time: ``|e|`` first reaches a level or falls to one, or first takes its
+#: largest value (of the samples of sign opposite to the window's first, for ``_OPPOSITE``).
+#: Each lies in the segment located by a running quantity kept at every segment start
+#: (``_LOCATED_BY``: the peak, the opposite peak, the least ``|e|``). The largest values are
+#: found as the first maximum within that segment, not as the first sample equal to the
+#: scan's maximum: in float32 the re-simulated segment may round a sample differently.
+_REACHES, _PEAK, _OPPOSITE, _FALLS = 0, 1, 2, 3
+_LOCATED_BY = (0, 0, 1, 2)
+
+#: Segments re-simulated after the scan per output: three first times in each of the
+#: transient and disturbance windows (and one more per run, the transient window's end).
+_RESIMULATED_PER_OUTPUT = 6
+
 
 def segment_length(n: int, n_out: int) -> int:
     """Steps per checkpoint segment of an ``n``-step run of a system with ``n_out`` outputs.
 
-    After the scan, ``1 + 4 n_out`` segments are re-simulated (the transient window's end, and
-    two rise-time thresholds in each of two windows per output), ``(1 + 4 n_out) C`` steps in
-    all, while each of the ``n / C`` segment starts costs about ``_SEGMENT_START_STEPS`` steps.
-    Their sum is least at ``C = √(1.5 n / (1 + 4 n_out))``: for two outputs 82 steps at
-    ``N = 40 000`` (488 segments; 128 segments of 313 steps ran 7 % slower in float32) and
-    26 at ``N = 4 000``. At most :data:`MAX_SEGMENTS` segments, to bound the memory."""
-    c = math.ceil(math.sqrt(_SEGMENT_START_STEPS * n / (1 + 4 * n_out)))
+    After the scan, ``r = 1 + 6 n_out`` segments are re-simulated (the transient window's end,
+    and three first times in each of two windows per output), ``r C`` steps in all, while
+    each of the ``n / C`` segment starts costs about ``_SEGMENT_START_STEPS`` steps. Their sum
+    is least at ``C = √(1.5 n / r)``: for two outputs 68 steps at ``N = 40 000`` (589
+    segments, capped at 512 of 79 steps; 128 segments of 313 steps ran 7 % slower in
+    float32 when 9 segments were re-simulated) and 22 at ``N = 4 000``. At most
+    :data:`MAX_SEGMENTS` segments, to bound the memory."""
+    r = 1 + _RESIMULATED_PER_OUTPUT * n_out
+    c = math.ceil(math.sqrt(_SEGMENT_START_STEPS * n / r))
     return max(1, c, math.ceil(n / MAX_SEGMENTS))
 
 
 class SignalAccumulator(NamedTuple):
     """Running state of :func:`signal_metrics` for every (window, output) pair at once.
 
-    The fields a settling time needs have shape ``(K,)``, the others (extremes, peaks, rise
-    and peak times) shape ``(R,)``, ``R ≤ K``: the last ``K − R`` pairs (the recovery
-    window's) report only a settling time, so nothing else is carried for them. In the scan
-    ``K = 2 × outputs`` (the current window's pairs, then the recovery window's) and
-    ``R = outputs`` (see :class:`_Streams`); the metrics read all three windows, window-major
-    (``K = 3 × outputs``, ``R = 2 × outputs``). One fused update per field per step, whatever
-    the number of outputs and windows."""
+    The fields a settling time needs have shape ``(K,)``, the others (extremes, peak, least
+    ``|e|``, largest opposite excursion) shape ``(R,)``, ``R ≤ K``: the last ``K − R`` pairs
+    (the recovery window's) report only a settling time, so nothing else is carried for
+    them. In the scan ``K = 2 × outputs`` (the current window's pairs, then the recovery
+    window's) and ``R = outputs`` (see :class:`_Streams`); the metrics read all three
+    windows, window-major (``K = 3 × outputs``, ``R = 2 × outputs``). One fused update per
+    field per step, whatever the number of outputs and windows."""
 
     started: Array
     e_a: Array
@@ -82,12 +105,9 @@ class SignalAccumulator(NamedTuple):
     band: Array
     e_max: Array
     e_min: Array
-    P: Array
-    t_P: Array
-    t_in90: Array
-    t_in10: Array
-    opp: Array
-    t_opp: Array
+    P: Array  # max |e|
+    a_min: Array  # min |e|
+    opp: Array  # max |e| over the samples of sign opposite to e_a (−1: none yet)
     settle: Settling
 
 
@@ -107,11 +127,8 @@ def _acc_init(dtype, K: int, R: int) -> SignalAccumulator:
         e_max=r(-jnp.inf),
         e_min=r(jnp.inf),
         P=r(-1.0),
-        t_P=r(jnp.nan),
-        t_in90=r(jnp.nan),
-        t_in10=r(jnp.nan),
+        a_min=r(jnp.inf),
         opp=r(-1.0),
-        t_opp=r(jnp.nan),
         settle=Settling(
             any_out=jnp.broadcast_to(settle.any_out, (K,)),
             t_after_out=c(jnp.nan),
@@ -145,10 +162,7 @@ def _acc_update(
     def prev(field, fresh):
         return jnp.where(sr, fresh, field)
 
-    P, opp_prev = prev(acc.P, -1.0), prev(acc.opp, -1.0)
-    t_in90, t_in10 = prev(acc.t_in90, nan), prev(acc.t_in10, nan)
-    abs_ea = jnp.abs(e_ar)
-    new_peak = wr & (ar > P)
+    P, a_min, opp_prev = prev(acc.P, -1.0), prev(acc.a_min, jnp.inf), prev(acc.opp, -1.0)
     opp = wr & (er * jnp.sign(e_ar) < 0) & (ar > opp_prev)
     settle = acc.settle
     settle = settle._replace(
@@ -161,28 +175,48 @@ def _acc_update(
         band=band,
         e_max=jnp.where(wr, jnp.maximum(prev(acc.e_max, -jnp.inf), er), acc.e_max),
         e_min=jnp.where(wr, jnp.minimum(prev(acc.e_min, jnp.inf), er), acc.e_min),
-        P=jnp.where(new_peak, ar, P),
-        t_P=jnp.where(new_peak, t, prev(acc.t_P, nan)),
-        t_in90=jnp.where(wr & jnp.isnan(t_in90) & (ar <= 0.9 * abs_ea), t, t_in90),
-        t_in10=jnp.where(wr & jnp.isnan(t_in10) & (ar <= 0.1 * abs_ea), t, t_in10),
+        P=jnp.where(wr & (ar > P), ar, P),
+        a_min=jnp.where(wr & (ar < a_min), ar, a_min),
         opp=jnp.where(opp, ar, opp_prev),
-        t_opp=jnp.where(opp, t, prev(acc.t_opp, nan)),
         settle=settling_update(settle, w, t_next, a, band),
     )
 
 
-def _acc_finish(
-    acc: SignalAccumulator, t_rest10: Array, t_rest90: Array
-) -> tuple[SignalMetrics, Array]:
-    """The metrics of the first ``R`` pairs (each field of shape ``(R,)``) and the settling
+def _displaced(acc: SignalAccumulator) -> Array:
+    """Whether each of the first ``R`` pairs' windows starts displaced (``|e_a| ≥ 0.1 P``)."""
+    return jnp.abs(acc.e_a[: acc.P.shape[0]]) >= 0.1 * acc.P
+
+
+def _first_levels(acc: SignalAccumulator) -> tuple[Array, Array]:
+    """The three first times each of the first ``R`` pairs needs, as (kind, level), each
+    ``(3, R)``: a displaced start, the first ``|e| ≤ 0.9 |e_a|`` and ``≤ 0.1 |e_a|`` (rise)
+    and the first largest opposite ``|e|`` (peak); a start at rest, the first ``|e| ≥ 0.1 P``,
+    ``≥ 0.9 P`` (rise) and the first largest ``|e|`` (peak). The levels of the largest values
+    locate their segments only."""
+    R = acc.P.shape[0]
+    d = _displaced(acc)
+    abs_ea = jnp.abs(acc.e_a[:R])
+    kind = jnp.stack([jnp.where(d, _FALLS, _REACHES)] * 2 + [jnp.where(d, _OPPOSITE, _PEAK)])
+    level = jnp.stack(
+        [
+            jnp.where(d, 0.9 * abs_ea, 0.1 * acc.P),
+            jnp.where(d, 0.1 * abs_ea, 0.9 * acc.P),
+            jnp.where(d, acc.opp, acc.P),
+        ]
+    )
+    return kind, level
+
+
+def _acc_finish(acc: SignalAccumulator, t_first: Array) -> tuple[SignalMetrics, Array]:
+    """The metrics of the first ``R`` pairs (each field of shape ``(R,)``), given the times
+    of :func:`_first_levels` (``(3, R)``; NaN where no sample qualifies), and the settling
     time of every pair (``(K,)``)."""
     nan = jnp.asarray(jnp.nan, acc.P.dtype)
     R = acc.P.shape[0]
     settling = jnp.where(acc.started, settling_hard(acc.settle, acc.t_a), nan)
-    started, e_a, t_a = acc.started[:R], acc.e_a[:R], acc.t_a[:R]
-    displaced = jnp.abs(e_a) >= 0.1 * acc.P
-    rise = jnp.where(displaced, acc.t_in10 - acc.t_in90, t_rest90 - t_rest10)
-    peak = jnp.where(displaced, jnp.where(acc.opp >= 0, acc.t_opp - t_a, nan), acc.t_P - t_a)
+    started, t_a = acc.started[:R], acc.t_a[:R]
+    rise = t_first[1] - t_first[0]
+    peak = jnp.where(_displaced(acc) & (acc.opp < 0), nan, t_first[2] - t_a)
 
     def win(v):
         return jnp.where(started, v, nan)
@@ -300,11 +334,17 @@ def stream_metrics(
 
     def begin_segment(state):
         """The state with ``before`` kept, and the segment's record: its checkpoint, whether
-        the disturbance window had begun, and the current window's running peaks."""
+        the disturbance window had begun, and the current window's running quantities that
+        locate the first times (see ``_REACHES``)."""
         carry, streams = state
         d = streams.disturbed
         before = jax.tree.map(lambda b, c: jnp.where(d, b, c), streams.before, streams.acc)
-        return (carry, streams._replace(before=before)), (carry, d, streams.acc.P)
+        acc = streams.acc
+        return (carry, streams._replace(before=before)), (
+            carry,
+            d,
+            jnp.stack([acc.P, acc.opp, acc.a_min]),
+        )
 
     def segment(state, j):
         state, record = begin_segment(state)
@@ -317,7 +357,7 @@ def stream_metrics(
         state, last = begin_segment(state)
         records = jax.tree.map(lambda a, b: jnp.concatenate([a, b[None]]), records, last)
         state, _ = jax.lax.scan(plain_step, state, n_full * C + jnp.arange(rem))
-    checkpoints, seg_disturbed, seg_P = records
+    checkpoints, seg_disturbed, seg_running = records
     carry, streams = state
     final = sample_at(carry, jnp.asarray(n))
     streams = observe(streams, final, jnp.asarray(n), jnp.array(False))
@@ -356,41 +396,69 @@ def stream_metrics(
             for name in SignalAccumulator._fields
         }
     )
-    seg_peaks = jnp.concatenate(
+    # Each segment's starting running quantities, per kind and shaped pair (3, segments,
+    # 2 n_out): the transient window's are its final values once it has ended, the
+    # disturbance window's fresh until it begins.
+    seg_running = jnp.moveaxis(seg_running, 0, 1)  # (3, segments, n_out)
+    final_running = jnp.stack([signals.P, signals.opp, signals.a_min])[:, :n_out]
+    fresh_running = jnp.asarray([-1.0, -1.0, jnp.inf], dtype)[:, None, None]
+    begun = seg_disturbed[None, :, None]
+    seg_stats = jnp.concatenate(
         [
-            jnp.where(seg_disturbed[:, None], signals.P[:n_out], seg_P),
-            jnp.where(seg_disturbed[:, None], seg_P, -1.0),
+            jnp.where(begun, final_running[:, None, :], seg_running),
+            jnp.where(begun, seg_running, fresh_running),
         ],
-        axis=1,
+        axis=2,
     )
     state_of = jnp.asarray([o.state for o in outputs])
+    sign_a = jnp.sign(signals.e_a[:n_rise])
 
-    def first_crossing(k: Array, level: Array) -> Array:
-        """Time of the first sample of accumulator ``k``'s window with ``|e| ≥ level``."""
-        idx = state_of[k % n_out]
-        kind = k // n_out
-        j = jnp.maximum(jnp.sum(seg_peaks[:, k] < level) - 1, 0)
+    def candidate(kind: Array, level: Array, k: Array, smp: Sample) -> tuple[Array, Array]:
+        """Whether sample ``smp`` can be shaped pair ``k``'s first time of ``kind``, and its
+        ``|e|``."""
+        v = smp.x[state_of[k % n_out]]
+        a = jnp.abs(v)
+        wins = _windows(scenario, smp.t)
+        w = jnp.where(k < n_out, wins[0], wins[1])
+        opposite = (kind != _OPPOSITE) | (v * sign_a[k] < 0)
+        crossed = jnp.where(kind == _FALLS, a <= level, (a >= level) | (kind >= _PEAK))
+        return w & opposite & crossed, a
+
+    def first_time(kind: Array, level: Array, k: Array) -> Array:
+        """Time of shaped pair ``k``'s first sample of ``kind`` at ``level``; NaN if none."""
+        stat = seg_stats[jnp.asarray(_LOCATED_BY)[kind], :, k]
+        before_it = jnp.where(kind == _FALLS, stat > level, stat < level)
+        j = jnp.maximum(jnp.sum(before_it) - 1, 0)
         start = jax.tree.map(lambda a: a[j], checkpoints)
+        largest = (kind == _PEAK) | (kind == _OPPOSITE)
+
+        def take(smp, found, best):
+            ok, a = candidate(kind, level, k, smp)
+            return ok & jnp.where(largest, a > best, jnp.isnan(found)), a
 
         def body(state, m):
-            c, found = state
+            c, found, best = state
             i = j * C + m
             c_new, smp = step(c, i)
-            wins = _windows(scenario, smp.t)
-            w = jnp.where(kind == 0, wins[0], wins[1])
-            hit = (i < n) & w & (jnp.abs(smp.x[idx]) >= level) & jnp.isnan(found)
-            return (c_new, jnp.where(hit, smp.t, found)), None
+            new, a = take(smp, found, best)
+            new = new & (i < n)
+            return (c_new, jnp.where(new, smp.t, found), jnp.where(new, a, best)), None
 
-        (_, found), _ = jax.lax.scan(body, (start, jnp.asarray(jnp.nan, dtype)), jnp.arange(C))
-        return jnp.where(jnp.isnan(found), final.t, found)
+        none = jnp.asarray(jnp.nan, dtype)
+        (_, found, best), _ = jax.lax.scan(
+            body, (start, none, jnp.asarray(-1.0, dtype)), jnp.arange(C)
+        )
+        at_end, _ = take(final, found, best)
+        return jnp.where(at_end, final.t, found)
 
-    peaks = signals.P[:n_rise]
-    ks = jnp.arange(n_rise)
-    levels = jnp.concatenate([0.1 * peaks, 0.9 * peaks])
-    crossings = jax.vmap(first_crossing)(jnp.concatenate([ks, ks]), levels)
-    t10, t90 = crossings[:n_rise], crossings[n_rise:]
-
-    shaped, settling = _acc_finish(signals, t10, t90)
+    kinds, levels = _first_levels(jax.tree.map(lambda v: v[:n_rise], signals))
+    pairs = jnp.broadcast_to(jnp.arange(n_rise), kinds.shape)
+    # One after the other, not vmapped: each re-simulation then runs on the chunk's batch, not
+    # on 6 n_out times it (measured, float32, T = 2 s, B = 1 000: 95.0 against 113.2 ns per
+    # scenario-step).
+    queries = (kinds.ravel(), levels.ravel(), pairs.ravel())
+    t_first = jax.lax.map(lambda q: first_time(*q), queries)
+    shaped, settling = _acc_finish(signals, t_first.reshape(kinds.shape))
     sig = [jax.tree.map(lambda v, k=k: v[k], shaped) for k in range(n_rise)]
     metrics = TrajectoryMetrics(
         names=tuple(o.name for o in outputs),
