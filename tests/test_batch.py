@@ -178,6 +178,21 @@ def test_default_chunks_are_balanced_and_waste_little_padding():
     assert chunk_size(10_000, 2, 1_001) == 1_002 and chunk_size(500, 2, 1_000) == 500
 
 
+def _assert_equal_to_single_runs(got: dict, sc, T1: float, dt: float, labels: list[str]):
+    """Each scenario's batch metrics (``got``, by column) equal those of its own stored
+    trajectory."""
+    for i, label in enumerate(labels):
+        one = jax.tree.map(lambda a, i=i: a[i], sc)
+        traj = simulate(BSMC(), one, T=T1, dt=dt)
+        ref = metric_columns(
+            jax.tree.map(lambda a: np.asarray(a)[None], trajectory_metrics(traj, one))
+        )
+        for name, values in got.items():
+            np.testing.assert_allclose(
+                values[i], ref[name][0], rtol=1e-10, atol=1e-12, err_msg=f"{label}: {name}"
+            )
+
+
 @pytest.mark.parametrize("T1", [0.05, 0.6, 3.0])
 def test_first_times_found_after_the_scan_equal_the_stored_trajectorys(T1):
     """Rise and peak times are found after the scan, each in the one segment re-simulated from
@@ -188,18 +203,7 @@ def test_first_times_found_after_the_scan_equal_the_stored_trajectorys(T1):
     rng = ScenarioRanges(t_on=(0.0, 1.0), duration=(0.2, 1.0), p0=(-0.05, 0.05))
     sc = sample_scenarios(jax.random.key(11), 8, rng)
     got = metric_columns(simulate_batch(BSMC(), sc, T=T1, dt=dt).metrics)
-    for i in range(8):
-        one = jax.tree.map(lambda a, i=i: a[i], sc)
-        ref = metric_columns(
-            jax.tree.map(
-                lambda a: np.asarray(a)[None],
-                trajectory_metrics(simulate(BSMC(), one, T=T1, dt=dt), one),
-            )
-        )
-        for name, values in got.items():
-            np.testing.assert_allclose(
-                values[i], ref[name][0], rtol=1e-10, atol=1e-12, err_msg=f"T {T1}: {name}"
-            )
+    _assert_equal_to_single_runs(got, sc, T1, dt, [f"T {T1}"] * 8)
     peaks = np.concatenate([got[f"{o}.peak_time"] for o in ("pendulum", "cart")])
     rises = np.concatenate([got[f"{o}.rise_time"] for o in ("pendulum", "cart")])
     assert np.any(np.isnan(peaks)) and np.any(np.isfinite(peaks))
@@ -226,18 +230,7 @@ def test_transient_window_ending_anywhere_is_recovered_exactly():
     sc = dataclasses.replace(sc, t_on=jnp.asarray(t_on), t_off=jnp.asarray(t_off))
     batch = simulate_batch(BSMC(), sc, T=T1, dt=dt, chunk=8)
     got = metric_columns(batch.metrics)
-    for i in range(7):
-        one = jax.tree.map(lambda a, i=i: a[i], sc)
-        ref = metric_columns(
-            jax.tree.map(
-                lambda a: np.asarray(a)[None],
-                trajectory_metrics(simulate(BSMC(), one, T=T1, dt=dt), one),
-            )
-        )
-        for name, values in got.items():
-            np.testing.assert_allclose(
-                values[i], ref[name][0], rtol=1e-10, atol=1e-12, err_msg=f"t_on {t_on[i]}: {name}"
-            )
+    _assert_equal_to_single_runs(got, sc, T1, dt, [f"t_on {v}" for v in t_on])
     # The windows were as intended: no transient window at t_on = 0, no disturbance one at 5 s.
     assert np.isnan(got["cart.overshoot"][0]) and not np.isnan(got["cart_disturbance.overshoot"][0])
     assert not np.isnan(got["cart.overshoot"][1]) and np.isnan(got["cart_disturbance.overshoot"][1])
