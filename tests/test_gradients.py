@@ -1,12 +1,15 @@
 """Gradients of a trajectory cost with respect to all eight gains against central
 finite differences in float64. A `stop_gradient` used to freeze θ2 would fail this test."""
 
+import os
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from bsmc_jax import BSMC, Gains, paper_scenario, simulate
+from bsmc_jax.control.bsmc import generated_law
 
 T, DT = 2.0, 1e-2
 SCEN = paper_scenario(0.4, disturbance="none")
@@ -41,11 +44,21 @@ def test_gain_gradient_matches_central_differences(variant):
     assert np.all(np.isfinite(grad)) and float(value) > 0
     rel = np.abs(grad - fd) / np.maximum(np.abs(fd), 1e-3 * np.max(np.abs(fd)))
     if np.max(rel) > 1e-5:
-        # Say whether the one compiled program gives the same costs a second time (a run of
-        # the whole suite once failed here with some costs far off; alone it passes).
+        # Say whether the one compiled program gives the same costs a second time, and whether
+        # a program compiled afresh (every cache cleared) does (a run of the whole suite once
+        # failed here with some costs far off; alone it passes), with the process's settings.
         again = costs()
         same = "the same" if np.array_equal(c, again) else f"different: {again.tolist()}"
+        jax.clear_caches()
+        fresh_value = float(jax.jit(cost)(theta0))
+        settings = {
+            "x64": jax.config.jax_enable_x64,
+            "XLA_FLAGS": os.environ.get("XLA_FLAGS"),
+            "devices": jax.device_count(),
+            "closed form": generated_law(BSMC(variant=variant)) is not None,
+        }
         raise AssertionError(
             f"rel {rel}, grad {grad}, fd {fd}; costs at theta0 ± h·e_i {c.tolist()}, "
-            f"value {float(value)!r}; evaluated again: {same}"
+            f"value {float(value)!r}; evaluated again: {same}; compiled afresh: "
+            f"{fresh_value!r}; {settings}"
         )
