@@ -451,7 +451,7 @@ def stream_metrics(
         at_end, _ = take(final, found, best)
         return jnp.where(at_end, final.t, found)
 
-    kinds, levels = _first_levels(jax.tree.map(lambda v: v[:n_rise], signals))
+    kinds, levels = _first_levels(signals)  # (3, n_rise) each
     pairs = jnp.broadcast_to(jnp.arange(n_rise), kinds.shape)
     # One after the other, not vmapped: each re-simulation then runs on the chunk's batch, not
     # on 6 n_out times it (measured, float32, T = 2 s, B = 1 000: 95.0 against 113.2 ns per
