@@ -1,4 +1,5 @@
-"""Metrics computed while the scan runs, with O(1) memory per scenario.
+"""Metrics computed while the scan runs, without storing the trajectory: O(min(√N, 512))
+checkpoints per scenario.
 
 The metrics of :func:`~bsmc_jax.signal_metrics` are running quantities (extremes, peak,
 band, settling) and first times: when ``|e|`` first reaches ``0.1 P``, ``0.9 P`` or ``P``
