@@ -363,20 +363,29 @@ def stream_metrics(
     final = sample_at(carry, jnp.asarray(n))
     streams = observe(streams, final, jnp.asarray(n), jnp.array(False))
 
+    def resimulate(j: Array, f, x0):
+        """Segment ``j`` run again from its checkpoint, each of its samples ``smp`` (step
+        ``i``; ``i ≥ n`` past the run's end) folded into ``x = f(x, i, smp)`` from ``x0``."""
+
+        def body(state, m):
+            c, x = state
+            i = j * C + m
+            c, smp = step(c, i)
+            return (c, f(x, i, smp)), None
+
+        start = jax.tree.map(lambda a: a[j], checkpoints)
+        (_, x), _ = jax.lax.scan(body, (start, x0), jnp.arange(C))
+        return x
+
     # The transient window's pairs where it ended: the segment from `before`, its samples
     # before t_on only.
-    j_end = jnp.maximum(jnp.sum(~seg_disturbed) - 1, 0)
-
-    def transient_step(state, m):
-        c, acc = state
-        i = j_end * C + m
-        c_new, smp = step(c, i)
+    def transient_fold(acc, i, smp):
         in_transient = jnp.broadcast_to((i < n) & (smp.t < scenario.t_on), (n_out,))
         no = jnp.array(False)
-        return (c_new, fold(acc, smp, i, in_transient, no, no)), None
+        return fold(acc, smp, i, in_transient, no, no)
 
-    start = jax.tree.map(lambda a: a[j_end], checkpoints)
-    (_, ended), _ = jax.lax.scan(transient_step, (start, streams.before), jnp.arange(C))
+    j_end = jnp.maximum(jnp.sum(~seg_disturbed) - 1, 0)
+    ended = resimulate(j_end, transient_fold, streams.before)
     d, acc = streams.disturbed, streams.acc
     fresh = _acc_init(dtype, n_out, n_out)
 
@@ -414,41 +423,32 @@ def stream_metrics(
     state_of = jnp.asarray([o.state for o in outputs])
     sign_a = jnp.sign(signals.e_a[:n_rise])
 
-    def candidate(kind: Array, level: Array, k: Array, smp: Sample) -> tuple[Array, Array]:
-        """Whether sample ``smp`` can be shaped pair ``k``'s first time of ``kind``, and its
-        ``|e|``."""
-        v = smp.x[state_of[k % n_out]]
-        a = jnp.abs(v)
-        wins = _windows(scenario, smp.t)
-        w = jnp.where(k < n_out, wins[0], wins[1])
-        opposite = (kind != _OPPOSITE) | (v * sign_a[k] < 0)
-        crossed = jnp.where(kind == _FALLS, a <= level, (a >= level) | (kind >= _PEAK))
-        return w & opposite & crossed, a
-
     def first_time(kind: Array, level: Array, k: Array) -> Array:
         """Time of shaped pair ``k``'s first sample of ``kind`` at ``level``; NaN if none."""
         stat = seg_stats[jnp.asarray(_LOCATED_BY)[kind], :, k]
         before_it = jnp.where(kind == _FALLS, stat > level, stat < level)
         j = jnp.maximum(jnp.sum(before_it) - 1, 0)
-        start = jax.tree.map(lambda a: a[j], checkpoints)
         largest = (kind == _PEAK) | (kind == _OPPOSITE)
 
         def take(smp, found, best):
-            ok, a = candidate(kind, level, k, smp)
-            return ok & jnp.where(largest, a > best, jnp.isnan(found)), a
+            """Whether ``smp`` is the time so far, and its ``|e|``."""
+            v = smp.x[state_of[k % n_out]]
+            a = jnp.abs(v)
+            wins = _windows(scenario, smp.t)
+            w = jnp.where(k < n_out, wins[0], wins[1])
+            opposite = (kind != _OPPOSITE) | (v * sign_a[k] < 0)
+            crossed = jnp.where(kind == _FALLS, a <= level, (a >= level) | largest)
+            better = jnp.where(largest, a > best, jnp.isnan(found))
+            return w & opposite & crossed & better, a
 
-        def body(state, m):
-            c, found, best = state
-            i = j * C + m
-            c_new, smp = step(c, i)
+        def f(x, i, smp):
+            found, best = x
             new, a = take(smp, found, best)
             new = new & (i < n)
-            return (c_new, jnp.where(new, smp.t, found), jnp.where(new, a, best)), None
+            return jnp.where(new, smp.t, found), jnp.where(new, a, best)
 
-        none = jnp.asarray(jnp.nan, dtype)
-        (_, found, best), _ = jax.lax.scan(
-            body, (start, none, jnp.asarray(-1.0, dtype)), jnp.arange(C)
-        )
+        x0 = (jnp.asarray(jnp.nan, dtype), jnp.asarray(-1.0, dtype))
+        found, best = resimulate(j, f, x0)
         at_end, _ = take(final, found, best)
         return jnp.where(at_end, final.t, found)
 
