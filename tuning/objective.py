@@ -35,9 +35,14 @@ from bsmc_jax import (
     settling_update,
 )
 from bsmc_jax.sim.loop import CONTROL_INPUT
+from bsmc_jax.sim.reverse import once_step
 
 from .config import AGGREGATES as AGGREGATES
 from .config import Objective as Objective
+
+
+#: How a gradient re-runs each step in the reverse scan (:func:`scenario_cost`).
+REVERSE_MODES = ("once", "checkpoint")
 
 
 class ScenarioCost(NamedTuple):
@@ -83,16 +88,30 @@ def scenario_cost(
     mode: str,
     features,
     segment: int | None = None,
+    reverse: str = "once",
 ) -> ScenarioCost:
     """Simulate one scenario and return its cost parts; traceable, ``vmap`` it over a batch.
 
-    The scan body is rematerialised in reverse mode (``jax.checkpoint``), so a gradient keeps
-    only the per-step carry and the law's output, O(steps) per scenario. With ``segment = S``
-    the steps are also grouped in checkpointed segments of ``S``: a gradient then stores
-    ``N/S + S`` carries instead of ``N``, for one more forward pass.
+    In reverse mode each step is re-run, so a gradient keeps only the per-step carry,
+    O(steps) per scenario. ``reverse="once"`` (the default) re-runs it with its shared values
+    computed once (:func:`bsmc_jax.sim.reverse.once_step`); ``"checkpoint"`` with
+    ``jax.checkpoint``, storing the law's output — slower, but also forward-differentiable
+    (``jax.jacfwd``). With ``segment = S`` the steps are also grouped in checkpointed segments
+    of ``S``: a gradient then stores ``N/S + S`` carries instead of ``N``, for one more
+    forward pass.
     """
+    if reverse not in REVERSE_MODES:
+        raise ValueError(f"reverse must be one of {', '.join(REVERSE_MODES)}, got {reverse!r}")
+    once = reverse == "once"
     init, step, _ = closed_loop(
-        controller, scenario, plant, limits, dt=dt, mode=mode, features=features
+        controller,
+        scenario,
+        plant,
+        limits,
+        dt=dt,
+        mode=mode,
+        features=features,
+        law_checkpoint=not once,
     )
     dtype = init.t_diverged.dtype
     x0 = init.x
@@ -122,7 +141,7 @@ def scenario_cost(
         )
         return (carry, acc), None
 
-    (carry, acc) = _checkpointed_scan(body, (init, acc0), n, segment)
+    (carry, acc) = _checkpointed_scan(body, (init, acc0), n, segment, once)
 
     soft_ts = tuple(settling_soft(a.settle, soft) for a in acc.signals)
     overshoot = acc.signals[0].opp
@@ -149,10 +168,14 @@ def scenario_cost(
     )
 
 
-def _checkpointed_scan(body, state, n: int, segment: int | None):
-    # Each step is re-run in the reverse scan, except the law's output, which is stored (one
-    # number per scenario-step): the law's own checkpoint re-runs it once, not twice.
-    step = jax.checkpoint(body, policy=jax.checkpoint_policies.save_only_these_names(CONTROL_INPUT))
+def _checkpointed_scan(body, state, n: int, segment: int | None, once: bool):
+    if once:
+        step = once_step(body)
+    else:
+        # Each step is re-run in the reverse scan, except the law's output, which is stored
+        # (one number per scenario-step): the law's own checkpoint re-runs it once, not twice.
+        policy = jax.checkpoint_policies.save_only_these_names(CONTROL_INPUT)
+        step = jax.checkpoint(body, policy=policy)
     if not segment or segment >= n:
         return jax.lax.scan(step, state, jnp.arange(n))[0]
     n_seg, rem = divmod(n, segment)

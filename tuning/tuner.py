@@ -177,6 +177,8 @@ def _local_parts(theta: jax.Array, scenarios, cfg: TuneConfig) -> ScenarioCost:
             dt=cfg.dt,
             mode=cfg.mode,
             features=Features(deltas=True, noise=_has_noise(cfg.ranges)),
+            # jax.jacfwd cannot run through the computed-once reverse step (a custom_vjp)
+            reverse="checkpoint" if cfg.grad == "fwd" else "once",
         )
 
     return jax.vmap(one)(scenarios)

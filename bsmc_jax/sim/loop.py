@@ -241,12 +241,15 @@ def closed_loop(
     dt: float,
     mode: str,
     features: Features,
+    law_checkpoint: bool = True,
 ) -> tuple[Carry, Callable[[Carry, Array], tuple[Carry, Sample]], Callable]:
     """The closed loop of one scenario as a scan body.
 
     Returns ``(init, step, sample_at)``: ``step(carry, i)`` advances from step ``i`` to
     ``i + 1`` and returns the :class:`Sample` at step ``i``; ``sample_at(carry, i)`` is that
     sample without advancing (for the final one). Divergence freezes the state.
+    ``law_checkpoint=False`` leaves out the law's own ``jax.checkpoint`` (for a scan whose
+    reverse step is :func:`bsmc_jax.sim.reverse.once_step`'s, where it only adds work).
     """
     u_max = limits.u_max
     bounded, bound_values = limits.resolve(plant)
@@ -291,7 +294,7 @@ def closed_loop(
     # scan's checkpoint policy may store it (the tuner's does) instead of running the law's
     # forward twice in each reverse step.
     # docs/performance.md, "Where a gradient's time goes".
-    law = jax.checkpoint(lambda xx, tt: controller(xx, tt))
+    law = jax.checkpoint(lambda xx, tt: controller(xx, tt)) if law_checkpoint else controller
 
     def control(x: tuple, t: Array, noise: Array | None) -> tuple[Array, ControlOutput]:
         if noise is not None:

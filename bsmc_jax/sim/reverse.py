@@ -1,0 +1,207 @@
+"""Reverse-mode scan steps whose shared intermediate values are computed once.
+
+A reverse-mode scan re-runs each step and applies its transpose. In that program many values
+of the re-run step are read by several parts of the transpose, and XLA's CPU fusion copies a
+chain of cheap operations (additions, multiplications, selects) into every kernel that reads
+its result; it never copies a division. Measured on the tuner's objective (cart-pendulum,
+``B = 32``): the reverse step's 2 217 operations became 8 636 after fusion, against 1 110 →
+1 261 in the forward step. :func:`once_step` wraps a scan body so that its reverse step is
+evaluated from its jaxpr with each such shared value divided by a runtime ``1.0``: the
+division makes it one kernel's output, read by the others, and changes no value (``x / 1`` is
+``x`` exactly, infinities, NaN and the sign of zero included). docs/performance.md, lever 14.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from jax.extend import core as jcore
+
+#: A value is computed once when it is read at least twice and at least this many cheap
+#: operations since the last computed-once value (or input) make it. Measured on the
+#: tuner's gradient (B = 32, T = 12 s, dt = 2 ms, one core): 8 → 5.0, 12 → 4.7, 20 → 4.8,
+#: 40 → 4.8 forward evaluations.
+MIN_CHAIN = 12
+
+# Primitives whose sub-jaxpr is evaluated in line, so that its values count like the others.
+_CALLS = {
+    "pjit": "jaxpr",
+    "jit": "jaxpr",
+    "closed_call": "call_jaxpr",
+    "core_call": "call_jaxpr",
+    "remat2": "jaxpr",
+    "checkpoint": "jaxpr",
+    "custom_jvp_call": "call_jaxpr",
+    "custom_vjp_call": "call_jaxpr",
+}
+# Primitives XLA's CPU fusion never copies into several kernels: their results are kernel
+# outputs already, so a chain restarts after them.
+_NOT_COPIED = {
+    "div",
+    "tanh",
+    "exp",
+    "exp2",
+    "log",
+    "log1p",
+    "expm1",
+    "sqrt",
+    "rsqrt",
+    "cbrt",
+    "pow",
+    "atan2",
+    "sin",
+    "cos",
+    "tan",
+    "logistic",
+    "erf",
+}
+_FLOATS = (jnp.dtype(jnp.float32), jnp.dtype(jnp.float64))
+
+
+def _sub_jaxpr(eqn) -> tuple[Any, tuple]:
+    j = eqn.params[_CALLS[eqn.primitive.name]]
+    if isinstance(j, jcore.ClosedJaxpr):
+        return j.jaxpr, tuple(j.consts)
+    return j, ()
+
+
+def _flatten(jaxpr, consts, in_nodes: list, flat: list, counter: list) -> list:
+    """Append ``jaxpr``'s equations, calls evaluated in line, to ``flat`` as ``(eqn, input
+    nodes, output nodes)``; a node is an int, or ``("lit", value)`` for a literal or constant.
+    Returns the output nodes."""
+    env: dict = {v: ("lit", c) for v, c in zip(jaxpr.constvars, consts, strict=True)}
+    env.update(zip(jaxpr.invars, in_nodes, strict=True))
+
+    def read(a):
+        return ("lit", a.val) if isinstance(a, jcore.Literal) else env[a]
+
+    for eqn in jaxpr.eqns:
+        ins = [read(a) for a in eqn.invars]
+        if eqn.primitive.name in _CALLS:
+            sub, sub_consts = _sub_jaxpr(eqn)
+            outs = _flatten(sub, sub_consts, ins, flat, counter)
+        else:
+            outs = []
+            for _ in eqn.outvars:
+                counter[0] += 1
+                outs.append(counter[0])
+            flat.append((eqn, ins, outs))
+        env.update(zip(eqn.outvars, outs, strict=True))
+    return [read(a) for a in jaxpr.outvars]
+
+
+def _computed_once(flat: list, inputs: list, outputs: list, min_chain: int) -> set:
+    """The nodes to compute once: float values read at least twice that at least
+    ``min_chain`` cheap operations make since the last such value or input."""
+    reads: dict = {}
+    for _, ins, _ in flat:
+        for n in ins:
+            if not isinstance(n, tuple):
+                reads[n] = reads.get(n, 0) + 1
+    for n in outputs:
+        if not isinstance(n, tuple):
+            reads[n] = reads.get(n, 0) + 1
+    chain = dict.fromkeys(inputs, 0)
+    constant: set = set()
+    once: set = set()
+    for eqn, ins, outs in flat:
+        if all(isinstance(n, tuple) or n in constant for n in ins):
+            constant.update(outs)  # XLA folds these
+            chain.update(dict.fromkeys(outs, 0))
+            continue
+        c = 0 if eqn.primitive.name in _NOT_COPIED else 1 + sum(
+            chain.get(n, 0) for n in ins if not isinstance(n, tuple)
+        )
+        for o, v in zip(outs, eqn.outvars, strict=True):
+            aval = v.aval
+            if (
+                reads.get(o, 0) >= 2
+                and c >= min_chain
+                and getattr(aval, "dtype", None) in _FLOATS
+            ):
+                once.add(o)
+                chain[o] = 0
+            else:
+                chain[o] = c
+    return once
+
+
+def shared_once(
+    fun: Callable, one: Callable[[Any], jax.Array], min_chain: int = MIN_CHAIN
+) -> Callable:
+    """``fun`` with the same values, evaluated from its jaxpr (calls, checkpoints and custom
+    derivatives' primal functions in line) so that each floating-point value that several
+    operations read, and that a chain of at least ``min_chain`` cheap operations computes, is
+    divided by ``one(dtype)`` — which must be exactly 1.0 and unknown to the compiler, e.g.
+    ``1 + 0·i`` for a loop index ``i``. Meant for code that is not differentiated again (a
+    custom VJP's backward pass): its derivatives would be those of the primal functions, not
+    of their custom rules."""
+
+    def run(*args):
+        closed, out_shape = jax.make_jaxpr(fun, return_shape=True)(*args)
+        counter = [0]
+        inputs = []
+        for _ in closed.jaxpr.invars:
+            counter[0] += 1
+            inputs.append(counter[0])
+        flat: list = []
+        outputs = _flatten(closed.jaxpr, closed.consts, inputs, flat, counter)
+        once = _computed_once(flat, inputs, outputs, min_chain)
+        values = dict(zip(inputs, jax.tree.leaves(args), strict=True))
+        ones: dict = {}
+
+        def read(n):
+            return n[1] if isinstance(n, tuple) else values[n]
+
+        for eqn, ins, outs in flat:
+            res = eqn.primitive.bind(*[read(n) for n in ins], **eqn.params)
+            if not eqn.primitive.multiple_results:
+                res = [res]
+            for o, r in zip(outs, res, strict=True):
+                if o in once:
+                    if r.dtype not in ones:
+                        ones[r.dtype] = one(r.dtype)
+                    r = r / ones[r.dtype]
+                values[o] = r
+        return jax.tree.unflatten(jax.tree.structure(out_shape), [read(n) for n in outputs])
+
+    return run
+
+
+def once_step(body: Callable, min_chain: int = MIN_CHAIN) -> Callable:
+    """A ``lax.scan`` body ``body(state, i) -> (state, out)`` with the same values whose
+    reverse-mode derivative keeps only the step's inputs, like ``jax.checkpoint(body)``, and
+    in the reverse scan re-runs the step and applies its transpose with its shared values
+    computed once (:func:`shared_once`). ``i`` is the step's integer index; ``body`` may close
+    over values being differentiated. Not forward-differentiable (a ``custom_vjp``)."""
+
+    def step(state, i):
+        conv, consts = jax.closure_convert(body, state, i)
+
+        @jax.custom_vjp
+        def run(consts, state, i):
+            return conv(state, i, *consts)
+
+        def fwd(consts, state, i):
+            return run(consts, state, i), (consts, state, i)
+
+        def bwd(res, ct):
+            consts, state, i = res
+
+            def back(consts, state, i, ct):
+                _, vjp = jax.vjp(lambda c, s: conv(s, i, *c), consts, state)
+                return vjp(ct)
+
+            def one(dtype):
+                return 1.0 + jnp.zeros((), dtype) * jnp.asarray(i).astype(dtype)
+
+            d_consts, d_state = shared_once(back, one, min_chain)(consts, state, i, ct)
+            return d_consts, d_state, None
+
+        run.defvjp(fwd, bwd)
+        return run(consts, state, i)
+
+    return step
