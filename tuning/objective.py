@@ -40,7 +40,6 @@ from bsmc_jax.sim.reverse import once_step
 from .config import AGGREGATES as AGGREGATES
 from .config import Objective as Objective
 
-
 #: How a gradient re-runs each step in the reverse scan (:func:`scenario_cost`).
 REVERSE_MODES = ("once", "checkpoint")
 

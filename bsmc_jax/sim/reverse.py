@@ -112,16 +112,14 @@ def _computed_once(flat: list, inputs: list, outputs: list, min_chain: int) -> s
             constant.update(outs)  # XLA folds these
             chain.update(dict.fromkeys(outs, 0))
             continue
-        c = 0 if eqn.primitive.name in _NOT_COPIED else 1 + sum(
-            chain.get(n, 0) for n in ins if not isinstance(n, tuple)
+        c = (
+            0
+            if eqn.primitive.name in _NOT_COPIED
+            else 1 + sum(chain.get(n, 0) for n in ins if not isinstance(n, tuple))
         )
         for o, v in zip(outs, eqn.outvars, strict=True):
             aval = v.aval
-            if (
-                reads.get(o, 0) >= 2
-                and c >= min_chain
-                and getattr(aval, "dtype", None) in _FLOATS
-            ):
+            if reads.get(o, 0) >= 2 and c >= min_chain and getattr(aval, "dtype", None) in _FLOATS:
                 once.add(o)
                 chain[o] = 0
             else:
@@ -171,6 +169,15 @@ def shared_once(
     return run
 
 
+def _one_at(i) -> Callable[[Any], jax.Array]:
+    """``dtype -> 1.0`` computed from the step index ``i``, which the compiler cannot fold."""
+
+    def one(dtype):
+        return 1.0 + jnp.zeros((), dtype) * jnp.asarray(i).astype(dtype)
+
+    return one
+
+
 def once_step(body: Callable, min_chain: int = MIN_CHAIN) -> Callable:
     """A ``lax.scan`` body ``body(state, i) -> (state, out)`` with the same values whose
     reverse-mode derivative keeps only the step's inputs, like ``jax.checkpoint(body)``, and
@@ -179,29 +186,42 @@ def once_step(body: Callable, min_chain: int = MIN_CHAIN) -> Callable:
     over values being differentiated. Not forward-differentiable (a ``custom_vjp``)."""
 
     def step(state, i):
-        conv, consts = jax.closure_convert(body, state, i)
+        closed, out_shape = jax.make_jaxpr(body, return_shape=True)(state, i)
+        consts = list(closed.consts)
+        out_tree = jax.tree.structure(out_shape)
+        # Closed-over tracers become explicit inputs (a custom VJP may not close over them):
+        # the floating-point ones differentiated, the others (integers, booleans) not.
+        traced = [k for k, c in enumerate(consts) if isinstance(c, jax.core.Tracer)]
+        diff = [k for k in traced if jnp.dtype(consts[k].dtype) in _FLOATS]
+        other = [k for k in traced if k not in diff]
+
+        def conv(d, o, state, i):
+            cs = list(consts)
+            for k, c in zip(diff + other, list(d) + list(o), strict=True):
+                cs[k] = c
+            outs = jcore.jaxpr_as_fun(jcore.ClosedJaxpr(closed.jaxpr, cs))(
+                *jax.tree.leaves((state, i))
+            )
+            return jax.tree.unflatten(out_tree, outs)
 
         @jax.custom_vjp
-        def run(consts, state, i):
-            return conv(state, i, *consts)
+        def run(d, o, state, i):
+            return conv(d, o, state, i)
 
-        def fwd(consts, state, i):
-            return run(consts, state, i), (consts, state, i)
+        def fwd(d, o, state, i):
+            return run(d, o, state, i), (d, o, state, i)
 
         def bwd(res, ct):
-            consts, state, i = res
+            d, o, state, i = res
 
-            def back(consts, state, i, ct):
-                _, vjp = jax.vjp(lambda c, s: conv(s, i, *c), consts, state)
+            def back(d, o, state, i, ct):
+                _, vjp = jax.vjp(lambda d_, s: conv(d_, o, s, i), d, state)
                 return vjp(ct)
 
-            def one(dtype):
-                return 1.0 + jnp.zeros((), dtype) * jnp.asarray(i).astype(dtype)
-
-            d_consts, d_state = shared_once(back, one, min_chain)(consts, state, i, ct)
-            return d_consts, d_state, None
+            d_d, d_state = shared_once(back, _one_at(i), min_chain)(d, o, state, i, ct)
+            return d_d, None, d_state, None
 
         run.defvjp(fwd, bwd)
-        return run(consts, state, i)
+        return run([consts[k] for k in diff], [consts[k] for k in other], state, i)
 
     return step

@@ -1,0 +1,136 @@
+"""The computed-once reverse step (bsmc_jax.sim.reverse): the same values as the plain function,
+shared chains compiled once, and the same gradient as `jax.checkpoint` — on toy functions and on
+the tuner's objective of every system."""
+
+import re
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from bsmc_jax import Features, num_steps
+from bsmc_jax import fastmath as fm
+from bsmc_jax.sim.reverse import once_step, shared_once
+from tuning.objective import scenario_cost
+from tuning.tuner import TuneConfig, Tuner, _has_noise, controller
+
+
+def _one(dtype):
+    return jnp.ones((), dtype)
+
+
+def _chain(x):
+    """A long chain of cheap operations (a polynomial), then read by several expensive ones."""
+    y = x
+    for k in range(12):
+        y = y * x + (0.1 + 0.01 * k)
+    return y
+
+
+def _toy(x, w):
+    y = _chain(x)
+    inner = jax.checkpoint(lambda a: fm.sin(a) * a + jnp.where(a > 0, a, -a))
+    z = jax.jit(lambda a, b: inner(a) * b)(y, w)
+    return jnp.tanh(y) + jnp.exp(-jnp.abs(y)) * w, jnp.log1p(jnp.abs(y)) / (1 + z * z), y
+
+
+def test_shared_once_changes_no_value():
+    x = jnp.array([0.3, -1.7, 2.5, 0.0, -0.0, jnp.inf, -jnp.inf, jnp.nan, 1e-300, 7.0])
+    w = jnp.linspace(-2.0, 2.0, x.size)
+    want = jax.jit(_toy)(x, w)
+    for min_chain in (1, 4, 12):
+        got = jax.jit(shared_once(_toy, _one, min_chain))(x, w)
+        for g, e in zip(got, want, strict=True):
+            g, e = np.asarray(g), np.asarray(e)
+            assert np.array_equal(g, e, equal_nan=True), (min_chain, g, e)
+            assert np.array_equal(np.signbit(g), np.signbit(e))
+
+
+def _reverse_loop_multiplications(hlo: str) -> int:
+    """Multiplications in the largest while-loop body of a compiled module (the reverse scan),
+    its fused kernels included."""
+    comps = dict(re.findall(r"\n%?([\w.\-]+) [^\n]*\{\n(.*?)\n\}", hlo, re.S))
+
+    def count(name: str) -> int:
+        text = comps[name]
+        called = re.findall(r"calls=%?([\w.\-]+)", text)
+        return len(re.findall(r" multiply\(", text)) + sum(count(c) for c in called)
+
+    return max(count(b) for b in re.findall(r"body=%?([\w.\-]+)", hlo))
+
+
+def test_shared_chains_are_compiled_once_in_the_reverse_step():
+    # Several kernels of the tuner's reverse step read the same values of the re-run step and
+    # XLA copies their chains into each of them, unless they are computed once. Counted here:
+    # 4 576 multiplications with jax.checkpoint, 1 781 computed once, and 3 311 with the same
+    # step but nothing computed once (MIN_CHAIN set past any chain), which fails.
+    counts = {}
+    for reverse in ("checkpoint", "once"):
+        f, theta = _objective("cart-pole", reverse)
+        hlo = jax.jit(jax.grad(f)).lower(theta).compile().as_text()
+        counts[reverse] = _reverse_loop_multiplications(hlo)
+    assert counts["once"] <= 0.7 * counts["checkpoint"], counts
+
+
+def test_once_step_gradient_equals_checkpoint():
+    def loss(p, step_fn):
+        def body(state, i):
+            x, count = state
+            t = i * 0.01
+            x = x + 0.01 * (jnp.tanh(p[0] * _chain(x)) - p[1] * x * jnp.cos(t)) / (1 + x * x)
+            return (x, count + 1), None
+
+        (x, count), _ = jax.lax.scan(step_fn(body), (jnp.linspace(-1, 1, 8), 0), jnp.arange(200))
+        return jnp.sum(x**2) + count * 0.0
+
+    p = jnp.array([0.7, 1.3])
+    want_v, want_g = jax.value_and_grad(loss)(p, jax.checkpoint)
+    got_v, got_g = jax.jit(jax.value_and_grad(loss), static_argnums=1)(p, once_step)
+    np.testing.assert_allclose(got_v, want_v, rtol=1e-14)
+    np.testing.assert_allclose(got_g, want_g, rtol=1e-12)
+
+
+def _objective(system: str, reverse: str):
+    cfg = TuneConfig.for_system(system, n_train=4, n_val=1, T=1.0, dt=2e-3)
+    scenarios = Tuner(cfg).train
+    n = num_steps(cfg.T, cfg.dt)
+    features = Features(deltas=True, noise=_has_noise(cfg.ranges))
+
+    def mean_cost(theta):
+        ctrl = controller(theta, cfg)
+
+        def one(s):
+            return scenario_cost(
+                ctrl,
+                s,
+                ctrl.system,
+                cfg.limits,
+                cfg.objective,
+                n=n,
+                dt=cfg.dt,
+                mode=cfg.mode,
+                features=features,
+                reverse=reverse,
+            ).cost
+
+        return jnp.mean(jax.vmap(one)(scenarios))
+
+    return mean_cost, jnp.asarray(cfg.init, jnp.float64)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("system", ["cart-pole", "crane", "tora"])
+def test_tuner_gradient_computed_once_equals_checkpointed(system):
+    once, theta = _objective(system, "once")
+    checkpointed, _ = _objective(system, "checkpoint")
+    v1, g1 = jax.jit(jax.value_and_grad(once))(theta)
+    v2, g2 = jax.jit(jax.value_and_grad(checkpointed))(theta)
+    assert np.all(np.isfinite(np.asarray(g1))) and np.any(np.asarray(g1) != 0)
+    np.testing.assert_allclose(v1, v2, rtol=1e-13)
+    np.testing.assert_allclose(g1, g2, rtol=1e-9, atol=1e-12 * float(np.max(np.abs(g2))))
+
+
+def test_unknown_reverse_mode_is_refused():
+    with pytest.raises(ValueError, match="reverse must be one of once, checkpoint"):
+        _objective("cart-pole", "stored")[0](jnp.asarray(TuneConfig().init, jnp.float64))
