@@ -96,11 +96,10 @@ def _flatten(jaxpr, consts, in_nodes: list, flat: list, counter: list) -> list:
 def _computed_once(flat: list, inputs: list, outputs: list, min_chain: int) -> set:
     """The nodes to compute once: float values read at least twice that at least
     ``min_chain`` cheap operations make since the last such value or input."""
-    reads: dict = {}
+    reads: dict = {}  # how many operations read each node
     for _, ins, _ in flat:
-        for n in ins:
-            if not isinstance(n, tuple):
-                reads[n] = reads.get(n, 0) + 1
+        for n in {n for n in ins if not isinstance(n, tuple)}:
+            reads[n] = reads.get(n, 0) + 1
     for n in outputs:
         if not isinstance(n, tuple):
             reads[n] = reads.get(n, 0) + 1
