@@ -11,7 +11,10 @@ the eight gains, on one device, adding one part to the row before:
 2. ``+ loop``: the closed loop as it runs (forcing, δ terms, noise, actuator limit, divergence
    checks, trackers), the same running cost;
 3. ``+ objective``: the tuner's per-scenario cost (:func:`tuning.objective.scenario_cost`:
-   soft settling times, energy, overshoot), i.e. what ``bsmc tune`` differentiates.
+   soft settling times, energy, overshoot), i.e. what ``bsmc tune`` differentiates, its
+   reverse step with shared values computed once (:func:`bsmc_jax.sim.reverse.once_step`);
+4. ``(checkpoint)``: the same objective, its reverse step ``jax.checkpoint``'s (rows 1-2 use
+   that too).
 
 For each row: the forward evaluation and one value-and-gradient, nanoseconds per
 scenario-step (medians of ``--repeats``, the rows and the two kinds interleaved), their ratio,
@@ -34,14 +37,26 @@ import time
 
 
 def while_fusions(hlo: str) -> list[int]:
-    """Fused kernels (plus copies) in each while loop's body of a compiled module, in order."""
+    """Fused kernels (plus copies) in each while loop's body of a compiled module: the loops
+    that store per-step values (a forward scan) first, then the others (a reverse scan)."""
     counts = []
     for m in re.finditer(r"while\(.*?body=%?([\w.\-]+)", hlo):
         body = re.search(r"\n%?" + re.escape(m.group(1)) + r" .*?\{\n(.*?)\n\}", hlo, re.S)
         if body:
             text = body.group(1)
-            counts.append(len(re.findall(r" fusion\(", text)) + len(re.findall(r" copy\(", text)))
-    return counts
+            kernels = len(re.findall(r" fusion\(", text)) + len(re.findall(r" copy\(", text))
+            counts.append(("dynamic-update-slice" not in _called_text(hlo, text), kernels))
+    return [k for _, k in sorted(counts)]
+
+
+def _called_text(hlo: str, text: str) -> str:
+    """``text`` and the fused computations it calls."""
+    parts = [text]
+    for name in re.findall(r"calls=%?([\w.\-]+)", text):
+        m = re.search(r"\n%?" + re.escape(name) + r" .*?\{\n(.*?)\n\}", hlo, re.S)
+        if m:
+            parts.append(m.group(1))
+    return "\n".join(parts)
 
 
 def main() -> None:
@@ -100,7 +115,7 @@ def main() -> None:
         state = (init, jnp.zeros((), jnp.float64))
         return jax.lax.scan(jax.checkpoint(body), state, jnp.arange(n))[0][1]
 
-    def objective(th, sc):
+    def objective(th, sc, reverse="once"):
         ctrl = controller(th, cfg)
         return scenario_cost(
             ctrl,
@@ -112,9 +127,15 @@ def main() -> None:
             dt=dt,
             mode=cfg.mode,
             features=features,
+            reverse=reverse,
         ).cost
 
-    rows = {"plant + law": plant_law, "+ loop": loop, "+ objective": objective}
+    rows = {
+        "plant + law": plant_law,
+        "+ loop": loop,
+        "+ objective": objective,
+        "(checkpoint)": lambda th, sc: objective(th, sc, "checkpoint"),
+    }
     compiled = {}
     fusions = {}
     for name, f in rows.items():
