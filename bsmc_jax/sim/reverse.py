@@ -20,10 +20,10 @@ import jax
 import jax.numpy as jnp
 from jax.extend import core as jcore
 
-#: A value is computed once when it is read at least twice and at least this many cheap
-#: operations since the last computed-once value (or input) make it. Measured on the
-#: tuner's gradient (B = 32, T = 12 s, dt = 2 ms, one core): 8 → 5.0, 12 → 4.7, 20 → 4.8,
-#: 40 → 4.8 forward evaluations.
+#: A value is computed once when at least two operations read it and at least this many
+#: cheap operations since the last computed-once value (or input) make it. Measured on the
+#: tuner's value and gradient (B = 32, T = 12 s, dt = 2 ms, one core, ns per scenario-step):
+#: 6 → 831, 12 → 814, 16 → 828, 24 → 858 (docs/performance.md, lever 14).
 MIN_CHAIN = 12
 
 # Primitives whose sub-jaxpr is evaluated in line, so that its values count like the others.
