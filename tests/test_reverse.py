@@ -9,11 +9,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from bsmc_jax import Features, num_steps
 from bsmc_jax import fastmath as fm
 from bsmc_jax.sim.reverse import once_step, shared_once
-from tuning.objective import scenario_cost
-from tuning.tuner import TuneConfig, Tuner, _has_noise, controller
+from tuning.tuner import TuneConfig, Tuner, _local_parts
 
 
 def _one(dtype):
@@ -94,27 +92,9 @@ def test_once_step_gradient_equals_checkpoint():
 def _objective(system: str, reverse: str):
     cfg = TuneConfig.for_system(system, n_train=4, n_val=1, T=1.0, dt=2e-3)
     scenarios = Tuner(cfg).train
-    n = num_steps(cfg.T, cfg.dt)
-    features = Features(deltas=True, noise=_has_noise(cfg.ranges))
 
     def mean_cost(theta):
-        ctrl = controller(theta, cfg)
-
-        def one(s):
-            return scenario_cost(
-                ctrl,
-                s,
-                ctrl.system,
-                cfg.limits,
-                cfg.objective,
-                n=n,
-                dt=cfg.dt,
-                mode=cfg.mode,
-                features=features,
-                reverse=reverse,
-            ).cost
-
-        return jnp.mean(jax.vmap(one)(scenarios))
+        return jnp.mean(_local_parts(theta, scenarios, cfg, reverse).cost)
 
     return mean_cost, jnp.asarray(cfg.init, jnp.float64)
 

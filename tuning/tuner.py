@@ -160,7 +160,14 @@ def _parts_on(theta: jax.Array, scenarios, cfg: TuneConfig, sharding) -> Scenari
     )(theta, scenarios)
 
 
-def _local_parts(theta: jax.Array, scenarios, cfg: TuneConfig) -> ScenarioCost:
+def _local_parts(
+    theta: jax.Array, scenarios, cfg: TuneConfig, reverse: str | None = None
+) -> ScenarioCost:
+    """Per-scenario parts on this device; ``reverse`` as in :func:`scenario_cost` (by
+    default what ``cfg.grad`` needs: ``jax.jacfwd`` cannot run through ``"once"``, a
+    ``custom_vjp``)."""
+    if reverse is None:
+        reverse = "checkpoint" if cfg.grad == "fwd" else "once"
     ctrl = controller(theta, cfg)
     plant = ctrl.system
     limits = cfg.limits
@@ -177,8 +184,7 @@ def _local_parts(theta: jax.Array, scenarios, cfg: TuneConfig) -> ScenarioCost:
             dt=cfg.dt,
             mode=cfg.mode,
             features=Features(deltas=True, noise=_has_noise(cfg.ranges)),
-            # jax.jacfwd cannot run through the computed-once reverse step (a custom_vjp)
-            reverse="checkpoint" if cfg.grad == "fwd" else "once",
+            reverse=reverse,
         )
 
     return jax.vmap(one)(scenarios)
