@@ -34,6 +34,7 @@ _MODULE_SECONDS = {
     "test_systems_cli.py": 72,
     "test_docs.py": 67,
     "test_newcomer.py": 56,
+    "test_reverse.py": 55,
     "test_simulate.py": 48,
     "test_host_devices.py": 42,
     "test_controller.py": 42,

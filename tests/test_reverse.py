@@ -2,6 +2,7 @@
 shared chains compiled once, and the same gradient as `jax.checkpoint` — on toy functions and on
 the tuner's objective of every system."""
 
+import functools
 import re
 
 import jax
@@ -63,11 +64,12 @@ def test_shared_chains_are_compiled_once_in_the_reverse_step():
     # XLA copies their chains into each of them, unless they are computed once. Counted here:
     # 4 576 multiplications with jax.checkpoint, 1 781 computed once, and 3 311 with the same
     # step but nothing computed once (MIN_CHAIN set past any chain), which fails.
-    counts = {}
-    for reverse in ("checkpoint", "once"):
-        f, theta = _objective("cart-pole", reverse)
-        hlo = jax.jit(jax.grad(f)).lower(theta).compile().as_text()
-        counts[reverse] = _reverse_loop_multiplications(hlo)
+    counts = {
+        reverse: _reverse_loop_multiplications(
+            _compiled_gradient("cart-pole", reverse)[0].as_text()
+        )
+        for reverse in ("checkpoint", "once")
+    }
     assert counts["once"] <= 0.7 * counts["checkpoint"], counts
 
 
@@ -99,13 +101,20 @@ def _objective(system: str, reverse: str):
     return mean_cost, jnp.asarray(cfg.init, jnp.float64)
 
 
+@functools.cache
+def _compiled_gradient(system: str, reverse: str):
+    """The tuner objective's value and gradient on a small batch, compiled once per module."""
+    f, theta = _objective(system, reverse)
+    return jax.jit(jax.value_and_grad(f)).lower(theta).compile(), theta
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("system", ["cart-pole", "crane", "tora"])
 def test_tuner_gradient_computed_once_equals_checkpointed(system):
-    once, theta = _objective(system, "once")
-    checkpointed, _ = _objective(system, "checkpoint")
-    v1, g1 = jax.jit(jax.value_and_grad(once))(theta)
-    v2, g2 = jax.jit(jax.value_and_grad(checkpointed))(theta)
+    once, theta = _compiled_gradient(system, "once")
+    checkpointed, _ = _compiled_gradient(system, "checkpoint")
+    v1, g1 = once(theta)
+    v2, g2 = checkpointed(theta)
     assert np.all(np.isfinite(np.asarray(g1))) and np.any(np.asarray(g1) != 0)
     np.testing.assert_allclose(v1, v2, rtol=1e-13)
     np.testing.assert_allclose(g1, g2, rtol=1e-9, atol=1e-12 * float(np.max(np.abs(g2))))
