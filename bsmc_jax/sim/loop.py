@@ -292,8 +292,9 @@ def closed_loop(
     # gradient: 209 -> 159 reverse kernels per step at B = 32, measured 8-15 % faster; the
     # forward evaluation is unchanged). Its output u carries the name CONTROL_INPUT, so that a
     # scan's checkpoint policy may store it (the tuner's does) instead of running the law's
-    # forward twice in each reverse step.
-    # docs/performance.md, "Where a gradient's time goes".
+    # forward twice in each reverse step. A scan whose reverse step is once_step's
+    # (bsmc_jax.sim.reverse) asks for no such checkpoint: there it only adds work.
+    # docs/performance.md, "Where a gradient's time goes" and lever 14.
     law = jax.checkpoint(lambda xx, tt: controller(xx, tt)) if law_checkpoint else controller
 
     def control(x: tuple, t: Array, noise: Array | None) -> tuple[Array, ControlOutput]:
