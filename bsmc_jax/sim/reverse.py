@@ -94,8 +94,10 @@ def _flatten(jaxpr, consts, in_nodes: list, flat: list, counter: list) -> list:
 
 
 def _computed_once(flat: list, inputs: list, outputs: list, min_chain: int) -> set:
-    """The nodes to compute once: float values read at least twice that at least
-    ``min_chain`` cheap operations make since the last such value or input."""
+    """The nodes to compute once: float values that at least two operations (or an output
+    and an operation) read and that at least ``min_chain`` cheap operations make since the
+    last such value or input, counted along every path (an upper bound of what XLA would
+    copy)."""
     reads: dict = {}  # how many operations read each node
     for _, ins, _ in flat:
         for n in {n for n in ins if not isinstance(n, tuple)}:
@@ -169,7 +171,12 @@ def shared_once(
 
 
 def _one_at(i) -> Callable[[Any], jax.Array]:
-    """``dtype -> 1.0`` computed from the step index ``i``, which the compiler cannot fold."""
+    """``dtype -> 1.0`` computed from the step index ``i``, which the compiler cannot fold.
+
+    Under ``vmap`` the custom VJP's residuals, ``i`` among them, are batched, so the divisor
+    has the values' shape and XLA keeps each division; a scalar divisor XLA turns into a
+    multiplication by its reciprocal, which it copies like any cheap operation (the values
+    stay exact either way)."""
 
     def one(dtype):
         return 1.0 + jnp.zeros((), dtype) * jnp.asarray(i).astype(dtype)
