@@ -141,11 +141,8 @@ def shared_once(
 
     def run(*args):
         closed, out_shape = jax.make_jaxpr(fun, return_shape=True)(*args)
-        counter = [0]
-        inputs = []
-        for _ in closed.jaxpr.invars:
-            counter[0] += 1
-            inputs.append(counter[0])
+        inputs = list(range(1, len(closed.jaxpr.invars) + 1))
+        counter = [len(inputs)]
         flat: list = []
         outputs = _flatten(closed.jaxpr, closed.consts, inputs, flat, counter)
         once = _computed_once(flat, inputs, outputs, min_chain)
@@ -215,7 +212,7 @@ def once_step(body: Callable, min_chain: int = MIN_CHAIN) -> Callable:
             return conv(d, o, state, i)
 
         def fwd(d, o, state, i):
-            return run(d, o, state, i), (d, o, state, i)
+            return conv(d, o, state, i), (d, o, state, i)
 
         def bwd(res, ct):
             d, o, state, i = res
