@@ -1,6 +1,8 @@
 """Test configuration: float64 everywhere (the library itself never changes JAX's config)."""
 
 import os
+import shutil
+import tempfile
 
 import jax
 
@@ -8,8 +10,19 @@ from bsmc_jax.cli.common import configure_cpu_loops
 
 jax.config.update("jax_enable_x64", True)
 
-# In-process CLI calls (bsmc_jax._cli.main) must not write JAX's compilation cache into the
-# user's home; subprocess tests set their own folder.
+# One JAX compilation cache for the run's test processes, in a folder of its own that the run
+# removes at its end: the xdist workers then compile a program that tests in both of them
+# need once, not once per worker (the suite 10 min 04 s -> 9 min 37 s on the 2-core machine;
+# docs/testing.md). The first process to load this file (pytest's controller, or the only
+# process) makes the folder; the workers inherit it. In-process CLI calls use it too; the
+# user's own cache is never touched, and subprocesses keep none ($BSMC_CACHE_DIR=off, below):
+# JAX writes an entry in place, so a process killed by a test could leave a partial one.
+_CACHE_OWNER = "BSMC_TEST_CACHE" not in os.environ
+if _CACHE_OWNER:
+    os.environ["BSMC_TEST_CACHE"] = tempfile.mkdtemp(prefix="bsmc-test-cache-")
+jax.config.update("jax_compilation_cache_dir", os.environ["BSMC_TEST_CACHE"])
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 os.environ.setdefault("BSMC_CACHE_DIR", "off")
 # One device per test process: an in-process CLI call would otherwise ask XLA for one per
 # core when it happens to be the first to start JAX's backend, and the rest of that worker
@@ -48,3 +61,8 @@ _MODULE_SECONDS = {
 
 def pytest_collection_modifyitems(session, config, items):
     items.sort(key=lambda item: -_MODULE_SECONDS.get(item.path.name, 0))  # stable: order kept
+
+
+def pytest_unconfigure(config):
+    if _CACHE_OWNER:
+        shutil.rmtree(os.environ.pop("BSMC_TEST_CACHE"), ignore_errors=True)

@@ -193,7 +193,7 @@ def _assert_equal_to_single_runs(got: dict, sc, T1: float, dt: float, labels: li
             )
 
 
-@pytest.mark.parametrize("T1", [0.05, 0.6, 3.0])
+@pytest.mark.parametrize("T1", [0.05, 1.013, 3.0])
 def test_first_times_found_after_the_scan_equal_the_stored_trajectorys(T1):
     """Rise and peak times are found after the scan, each in the one segment re-simulated from
     its checkpoint: check them against the metrics of each stored trajectory where the

@@ -50,7 +50,11 @@ def test_gain_gradient_matches_central_differences(variant):
         again = costs()
         same = "the same" if np.array_equal(c, again) else f"different: {again.tolist()}"
         jax.clear_caches()
-        fresh_value = float(jax.jit(cost)(theta0))
+        jax.config.update("jax_enable_compilation_cache", False)  # (the run's, conftest.py)
+        try:
+            fresh_value = float(jax.jit(cost)(theta0))
+        finally:
+            jax.config.update("jax_enable_compilation_cache", True)
         settings = {
             "x64": jax.config.jax_enable_x64,
             "XLA_FLAGS": os.environ.get("XLA_FLAGS"),

@@ -33,10 +33,13 @@ def test_tune_writes_a_gains_file_whose_metrics_bsmc_batch_reproduces(tmp_path, 
     d = tmp_path
     # (CMA-ES on all three knots: its candidates then score in the same program as the
     # gradient phase's and the start's)
+    # (--warm-start: the first line names both horizons when the first half is shortened)
     args = [*TINY, "--knots", "3", "--hybrid-knots", "3", "--out", str(d / "g.json"),
-            "--plot", str(d / "curve.png"), "--seed", "5"]  # fmt: skip
+            "--plot", str(d / "curve.png"), "--seed", "5", "--warm-start", "1"]  # fmt: skip
     assert main(["tune", *args]) == 0
     res = capsys.readouterr()
+    first = res.out.splitlines()[0]
+    assert "scenarios, T = 3 s (1 s for the first 50% of the run), dt = 0.01 s" in first, first
     doc = json.loads((d / "g.json").read_text())
     assert doc["schema"] == "bsmc-gains/2" and doc["system"] == "cart-pole"
     assert set(doc["metrics"]) == {"initial", "train", "validation"}
@@ -98,18 +101,6 @@ def test_tune_writes_a_gains_file_whose_metrics_bsmc_batch_reproduces(tmp_path, 
             assert ref is None
         else:
             assert v[mine] == pytest.approx(ref, rel=1e-9), mine
-
-
-def test_a_warm_start_is_named_in_the_header(tmp_path, capsys):
-    """The first line names both horizons when ``--warm-start`` shortens the first half."""
-    out = tmp_path / "g.json"
-    # (CMA-ES: forward programs only, quicker to compile than a gradient's)
-    args = [*TINY, "--method", "cmaes", "--popsize", "4", "--knots", "1", "--warm-start", "1",
-            "--out", str(out)]  # fmt: skip
-    assert main(["tune", *args]) == 0
-    first = capsys.readouterr().out.splitlines()[0]
-    assert "scenarios, T = 3 s (1 s for the first 50% of the run), dt = 0.01 s" in first, first
-    assert json.loads(out.read_text())["schema"] == "bsmc-gains/2"
 
 
 @pytest.mark.parametrize(
