@@ -1,14 +1,19 @@
 """Cost of one value-and-gradient of the tuning objective against one forward evaluation.
 
 For ``B`` scenarios (default 256), ``T = 40 s``, ``dt = 1 ms`` (sampled mode, float64), times
-one objective evaluation and one value-and-gradient with respect to the eight gains in each
-gradient mode — reverse (``jax.checkpoint`` on the scan body) and forward (``jax.jacfwd``,
-eight tangents) — and reports compile times, the median run times over ``--repeats``, their
+one objective evaluation and one value-and-gradient with respect to the gains in each
+gradient mode — reverse (the tuner's default: each step re-run with its shared values
+computed once, ``bsmc_jax.sim.reverse``) and forward (``jax.jacfwd``, one tangent per
+parameter) — and reports compile times, the median run times over ``--repeats``, their
 ratio and the peak resident memory. Each mode runs in a fresh process (so the peak memory is
 that mode's) that times the forward evaluation too, right before, so the ratio compares
-two timings from one process. A script, not a test.
+two timings from one process. XLA gets one CPU device per core, as ``bsmc tune`` asks for
+(``$BSMC_HOST_DEVICES`` overrides), and each loop compiled as one function. ``--knots K``
+tunes a schedule of ``K`` knots (``bsmc tune``'s default is 16) instead of the eight constant
+gains; forward mode is then left out (``8 K`` tangents). A script, not a test.
 
-Usage: ``python experiments/bench_grad.py [--B 256] [--T 40] [--dt 0.001] [--repeats 3]``
+Usage: ``python experiments/bench_grad.py [--B 256] [--T 40] [--dt 0.001] [--repeats 3]
+[--knots 1]``
 """
 
 from __future__ import annotations
@@ -24,21 +29,24 @@ import sys
 import time
 
 
-def one(kind: str, B: int, T: float, dt: float, repeats: int) -> dict:
-    from bsmc_jax.cli.common import configure_cpu_loops
+def one(kind: str, B: int, T: float, dt: float, repeats: int, knots: int) -> dict:
+    from bsmc_jax.cli.common import configure_cpu_loops, configure_host_devices
 
     configure_cpu_loops()  # as the CLI does, before JAX starts its backend
+    configure_host_devices()
     import jax
 
     jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp
-    import numpy as np
 
     from tuning.tuner import TuneConfig, Tuner, from_gains, make_loss, value_and_grad
 
-    cfg = TuneConfig(n_train=B, n_val=1, T=T, dt=dt, grad="fwd" if kind == "fwd" else "rev")
-    train = Tuner(cfg).train
-    z = jnp.asarray(from_gains(np.asarray(cfg.init), cfg.bounds))
+    cfg = TuneConfig(
+        n_train=B, n_val=1, T=T, dt=dt, grad="fwd" if kind == "fwd" else "rev", knots=knots
+    )
+    tuner = Tuner(cfg)
+    train = tuner.train
+    z = tuner.init_state().z[0] if knots > 1 else jnp.asarray(from_gains(cfg.init, cfg.bounds))
     value = jax.jit(lambda z, s: make_loss(cfg)(z, s)[0])
     grad = jax.jit(lambda z, s: value_and_grad(cfg)(z, s)[1])
 
@@ -66,6 +74,7 @@ def one(kind: str, B: int, T: float, dt: float, repeats: int) -> dict:
         "compile_s": g_compile,
         "run_s": g_run,
         "ratio": g_run / v_run,
+        "devices": jax.device_count(),
         "peak_rss_MiB": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
     }
 
@@ -76,18 +85,21 @@ def main() -> None:
     ap.add_argument("--T", type=float, default=40.0)
     ap.add_argument("--dt", type=float, default=1e-3)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--knots", type=int, default=1, help="knots of the schedule (1: constant)")
     ap.add_argument("--json", help="also write the figures to this JSON file")
     ap.add_argument("--_one", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args._one:
-        print(json.dumps(one(args._one, args.B, args.T, args.dt, args.repeats)))
+        print(json.dumps(one(args._one, args.B, args.T, args.dt, args.repeats, args.knots)))
         return
+    if args.knots < 1:
+        raise SystemExit(f"--knots must be >= 1, got {args.knots}")
     print(
         f"machine: {platform.node()}, {os.cpu_count()} CPUs; B = {args.B}, T = {args.T:g} s, "
-        f"dt = {args.dt:g} s, sampled, float64, median of {args.repeats}"
+        f"dt = {args.dt:g} s, {args.knots} knot(s), sampled, float64, median of {args.repeats}"
     )
     rows = {}
-    for kind in ("rev", "fwd"):
+    for kind in ("rev", "fwd") if args.knots == 1 else ("rev",):
         cmd = [
             sys.executable,
             __file__,
@@ -101,17 +113,20 @@ def main() -> None:
             str(args.dt),
             "--repeats",
             str(args.repeats),
+            "--knots",
+            str(args.knots),
         ]
         res = subprocess.run(cmd, capture_output=True, text=True)
         if res.returncode != 0:
             raise SystemExit(f"{kind} failed:\n{res.stderr[-3000:]}")
         r = json.loads(res.stdout.strip().splitlines()[-1])
         rows[kind] = r
-        label = {"rev": "reverse (checkpointed scan)", "fwd": "forward (jacfwd, 8 tangents)"}
+        label = {"rev": "reverse (computed once)", "fwd": "forward (jacfwd, 8 tangents)"}
         print(
             f"  {label[kind]:<30} objective: compile {r['value_compile_s']:5.1f} s, run "
             f"{r['value_run_s']:6.2f} s | value+grad: compile {r['compile_s']:5.1f} s, run "
-            f"{r['run_s']:7.2f} s | x{r['ratio']:5.2f} | peak RSS {r['peak_rss_MiB']:6.0f} MiB",
+            f"{r['run_s']:7.2f} s | x{r['ratio']:5.2f} | peak RSS {r['peak_rss_MiB']:6.0f} MiB | "
+            f"{r['devices']} device(s)",
             flush=True,
         )
     if args.json:
