@@ -89,11 +89,11 @@ def main() -> None:
     ap.add_argument("--json", help="also write the figures to this JSON file")
     ap.add_argument("--_one", help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.knots < 1:
+        ap.error(f"--knots must be >= 1, got {args.knots}")
     if args._one:
         print(json.dumps(one(args._one, args.B, args.T, args.dt, args.repeats, args.knots)))
         return
-    if args.knots < 1:
-        raise SystemExit(f"--knots must be >= 1, got {args.knots}")
     print(
         f"machine: {platform.node()}, {os.cpu_count()} CPUs; B = {args.B}, T = {args.T:g} s, "
         f"dt = {args.dt:g} s, {args.knots} knot(s), sampled, float64, median of {args.repeats}"
