@@ -123,3 +123,32 @@ def test_tuner_gradient_computed_once_equals_checkpointed(system):
 def test_unknown_reverse_mode_is_refused():
     with pytest.raises(ValueError, match="reverse must be one of once, checkpoint"):
         _objective("cart-pole", "stored")[0](jnp.asarray(TuneConfig().init, jnp.float64))
+
+
+def test_the_loops_diagnostics_and_reported_peaks_carry_no_derivative():
+    """The closed loop's diagnostics (smallest |coeff|, largest demanded |u|) and the
+    objective's reported-only values (peak |u|, hard settling times) are cut from the
+    gradient, so a reverse step does not transpose their updates; the cost's own parts keep
+    theirs (checked against finite differences in tests/test_schedule.py and elsewhere)."""
+    from bsmc_jax import BSMC, Gains, paper_scenario, simulate
+
+    scen = paper_scenario(0.4, disturbance="none")
+
+    def loop(theta):
+        traj = simulate(BSMC(gains=Gains(eta=theta[:4], gamma=theta[4:])), scen, T=0.2, dt=1e-2)
+        return jnp.stack([traj.min_abs_coeff, traj.max_abs_u_demand, jnp.sum(traj.u**2)])
+
+    theta = jnp.concatenate([Gains().eta, jnp.array([0.05, 0.08, 0.03, 0.1])])
+    jac = np.asarray(jax.jacrev(loop)(theta))
+    assert np.all(jac[:2] == 0.0) and np.count_nonzero(jac[2]) >= 4, jac
+
+    cfg = TuneConfig(n_train=2, n_val=2, T=0.2, dt=0.01)
+    train = Tuner(cfg).train
+
+    def parts(th):
+        p = _local_parts(th, train, cfg)
+        settling = sum(jnp.sum(jnp.nan_to_num(a)) for a in p.settling)
+        return jnp.stack([jnp.sum(p.max_abs_u), settling, jnp.sum(p.energy)])
+
+    jac = np.asarray(jax.jacrev(parts)(jnp.asarray(cfg.init_theta)))
+    assert np.all(jac[:2] == 0.0) and np.count_nonzero(jac[2]) >= 4, jac

@@ -64,8 +64,10 @@ class _Signal(NamedTuple):
 
 
 def _signal_update(acc: _Signal, w, t_next, e, e_a, band, soft: SoftSettling) -> _Signal:
+    settle = settling_update(acc.settle, w, t_next, jnp.abs(e), band, soft)
     return _Signal(
-        settle=settling_update(acc.settle, w, t_next, jnp.abs(e), band, soft),
+        # The hard settling time is reported, not tuned on (lever 15, scenario_cost).
+        settle=settle._replace(t_after_out=jax.lax.stop_gradient(settle.t_after_out)),
         opp=jnp.where(w, jnp.maximum(acc.opp, -jnp.sign(e_a) * e), acc.opp),
     )
 
@@ -92,7 +94,11 @@ def scenario_cost(
     """Simulate one scenario and return its cost parts; traceable, ``vmap`` it over a batch.
 
     In reverse mode each step is re-run, so a gradient keeps only the per-step carry,
-    O(steps) per scenario. ``reverse="once"`` (the default) re-runs it with its shared values
+    O(steps) per scenario. Only the cost and the parts it is made of carry derivatives:
+    ``max_abs_u``, the hard settling times and the loop's diagnostics are reported values whose
+    derivatives are cut (``jax.lax.stop_gradient``), so that a reverse step does not transpose
+    their updates with zero cotangents (docs/performance.md, lever 15).
+    ``reverse="once"`` (the default) re-runs it with its shared values
     computed once (:func:`bsmc_jax.sim.reverse.once_step`); ``"checkpoint"`` with
     ``jax.checkpoint``, storing the law's output — slower, but also forward-differentiable
     (``jax.jacfwd``). With ``segment = S`` the steps are also grouped in checkpointed segments
@@ -138,6 +144,7 @@ def scenario_cost(
             ),
             u=input_update(acc.u, smp.u, dt, jnp.array(True), i == 0),
         )
+        acc = acc._replace(u=acc.u._replace(max_abs_u=jax.lax.stop_gradient(acc.u.max_abs_u)))
         return (carry, acc), None
 
     (carry, acc) = _checkpointed_scan(body, (init, acc0), n, segment, once)

@@ -372,18 +372,31 @@ def closed_loop(
         bad, code, which = verdict(~finite, ~law_ok | ~out.ok, exceeded)
         diverged = carry.diverged | bad
         now = bad & live
+        # The diagnostics (when and why a run ended, how close the law came to its singularity
+        # and how much input it asked for) carry no derivative: nothing is tuned on them, and
+        # a reverse-mode step would otherwise transpose their updates with zero cotangents —
+        # |coeff| reaches deep into the law (the tuner's value and gradient 906 -> 762 ns per
+        # scenario-step with the objective's own reporting-only values cut as well;
+        # docs/performance.md, lever 15).
+        sg = jax.lax.stop_gradient
         new_carry = Carry(
             x=tuple(jnp.where(diverged, a, b) for a, b in zip(carry.x, x_next, strict=True)),
             waves=waves,
             diverged=diverged,
             status=jnp.where(now, code, carry.status),
             bound=jnp.where(now, which, carry.bound),
-            t_diverged=jnp.where(now, t + dt, carry.t_diverged),
-            min_abs_coeff=jnp.where(
-                live, jnp.minimum(carry.min_abs_coeff, jnp.abs(out.coeff)), carry.min_abs_coeff
+            t_diverged=sg(jnp.where(now, t + dt, carry.t_diverged)),
+            min_abs_coeff=sg(
+                jnp.where(
+                    live, jnp.minimum(carry.min_abs_coeff, jnp.abs(out.coeff)), carry.min_abs_coeff
+                )
             ),
-            max_abs_u_demand=jnp.where(
-                live, jnp.maximum(carry.max_abs_u_demand, jnp.abs(out.u)), carry.max_abs_u_demand
+            max_abs_u_demand=sg(
+                jnp.where(
+                    live,
+                    jnp.maximum(carry.max_abs_u_demand, jnp.abs(out.u)),
+                    carry.max_abs_u_demand,
+                )
             ),
         )
         return new_carry, sample(carry, t, u, out)
