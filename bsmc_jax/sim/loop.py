@@ -93,6 +93,9 @@ class Trajectory(NamedTuple):
             ``u_max`` at some step.
         min_abs_coeff: smallest ``|coeff|`` seen before divergence.
         max_abs_u_demand: largest ``|u|`` demanded by the law (before saturation).
+            ``t_diverged``, ``min_abs_coeff`` and ``max_abs_u_demand`` are diagnostics and
+            carry no derivative (zero under ``jax.grad``); differentiate ``coeff`` or ``u``
+            instead.
         status: the run's :class:`Status` (an integer array).
         bound: index of the state whose bound was reached (``STATE_BOUND``), else −1.
     """
