@@ -17,10 +17,14 @@ jax.config.update("jax_enable_x64", True)
 # process) makes the folder; the workers inherit it. In-process CLI calls use it too; the
 # user's own cache is never touched, and subprocesses keep none ($BSMC_CACHE_DIR=off, below):
 # JAX writes an entry in place, so a process killed by a test could leave a partial one.
+# JAX writes and reads an entry under a file lock only when the cache has a size limit
+# (`filelock`, the test extra): without one, a worker once read an entry the other was
+# still writing (a warning, and the program compiled again).
 _CACHE_OWNER = "BSMC_TEST_CACHE" not in os.environ
 if _CACHE_OWNER:
     os.environ["BSMC_TEST_CACHE"] = tempfile.mkdtemp(prefix="bsmc-test-cache-")
 jax.config.update("jax_compilation_cache_dir", os.environ["BSMC_TEST_CACHE"])
+jax.config.update("jax_compilation_cache_max_size", 8 * 2**30)
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 os.environ.setdefault("BSMC_CACHE_DIR", "off")
