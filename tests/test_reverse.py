@@ -125,6 +125,7 @@ def test_unknown_reverse_mode_is_refused():
         _objective("cart-pole", "stored")[0](jnp.asarray(TuneConfig().init, jnp.float64))
 
 
+@pytest.mark.slow
 def test_the_loops_diagnostics_and_reported_peaks_carry_no_derivative():
     """The closed loop's diagnostics (smallest |coeff|, largest demanded |u|) and the
     objective's reported-only values (peak |u|, hard settling times) are cut from the
