@@ -37,16 +37,15 @@ def one(kind: str, B: int, T: float, dt: float, repeats: int, knots: int) -> dic
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    import jax.numpy as jnp
 
-    from tuning.tuner import TuneConfig, Tuner, from_gains, make_loss, value_and_grad
+    from tuning.tuner import TuneConfig, Tuner, make_loss, value_and_grad
 
     cfg = TuneConfig(
         n_train=B, n_val=1, T=T, dt=dt, grad="fwd" if kind == "fwd" else "rev", knots=knots
     )
     tuner = Tuner(cfg)
     train = tuner.train
-    z = tuner.init_state().z[0] if knots > 1 else jnp.asarray(from_gains(cfg.init, cfg.bounds))
+    z = tuner.init_state().z[0]  # the starting gains, as the tuner holds them
     value = jax.jit(lambda z, s: make_loss(cfg)(z, s)[0])
     grad = jax.jit(lambda z, s: value_and_grad(cfg)(z, s)[1])
 
