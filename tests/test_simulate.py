@@ -263,3 +263,45 @@ def test_a_controller_function_gets_the_state_vector_and_bsmc_the_same_result():
     assert shapes and all(s == (4,) for s in shapes)
     np.testing.assert_allclose(wrapped.x, direct.x, rtol=1e-12, atol=1e-14)
     np.testing.assert_allclose(wrapped.u, direct.u, rtol=1e-12, atol=1e-14)
+
+
+def test_the_loops_initial_carry_is_batched_like_what_it_depends_on():
+    """Under ``vmap`` over scenarios or over gains every leaf of the loop's initial carry is
+    batched, so that batching its scan traces the body once (``bsmc_jax.sim.loop.tied_to``);
+    the disturbance's phase, which depends on the scenario only, stays shared over gains."""
+    import dataclasses
+
+    from bsmc_jax import Features, closed_loop
+
+    base = paper_scenario(0.3)
+
+    def field_of(name, x0, eta):
+        init, _, _ = closed_loop(
+            BSMC(gains=Gains(eta=eta, gamma=Gains().gamma)),
+            dataclasses.replace(base, x0=x0),
+            CartPole(),
+            Limits(),
+            dt=1e-3,
+            mode="sampled",
+            features=Features(deltas=False, noise=False),
+        )
+        return getattr(init, name)
+
+    x0 = jnp.asarray(base.x0)
+    eta = jnp.asarray(Gains().eta)
+    x0s, etas = jnp.stack([x0, 0.5 * x0]), jnp.stack([eta, 2.0 * eta])
+
+    def batched(f, arg):
+        try:  # a batched output cannot be returned unmapped
+            jax.vmap(f, out_axes=None)(arg)
+        except ValueError:
+            return True
+        return False
+
+    init, _, _ = closed_loop(
+        BSMC(), base, CartPole(), Limits(), dt=1e-3, mode="sampled",
+        features=Features(deltas=False, noise=False),
+    )  # fmt: skip
+    for name in init._fields:
+        assert batched(lambda a, n=name: field_of(n, a, eta), x0s), name
+        assert batched(lambda a, n=name: field_of(n, x0, a), etas) == (name != "waves"), name

@@ -34,7 +34,7 @@ from bsmc_jax import (
     settling_soft,
     settling_update,
 )
-from bsmc_jax.sim.loop import CONTROL_INPUT
+from bsmc_jax.sim.loop import CONTROL_INPUT, tied_to
 from bsmc_jax.sim.reverse import once_step
 
 from .config import AGGREGATES as AGGREGATES
@@ -147,6 +147,7 @@ def scenario_cost(
         acc = acc._replace(u=acc.u._replace(max_abs_u=jax.lax.stop_gradient(acc.u.max_abs_u)))
         return (carry, acc), None
 
+    acc0 = tied_to(acc0, init.t_diverged)  # batched like the loop's carry (tied_to)
     (carry, acc) = _checkpointed_scan(body, (init, acc0), n, segment, once)
 
     soft_ts = tuple(settling_soft(a.settle, soft) for a in acc.signals)

@@ -33,7 +33,7 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
-from ..sim.loop import Limits, Sample, closed_loop, final_status, is_singular
+from ..sim.loop import Limits, Sample, closed_loop, final_status, is_singular, tied_to
 from .accumulators import (
     InputAccumulator,
     Settling,
@@ -325,6 +325,7 @@ def stream_metrics(
 
     acc0 = _acc_init(dtype, 2 * n_out, n_out)
     streams0 = _Streams(acc=acc0, disturbed=jnp.array(False), before=acc0, u=input_init(dtype))
+    streams0 = tied_to(streams0, init.t_diverged)
     C = segment_length(n, n_out)
     n_full, rem = divmod(n, C)
 
@@ -374,7 +375,7 @@ def stream_metrics(
             return (c, f(x, i, smp)), None
 
         start = jax.tree.map(lambda a: a[j], checkpoints)
-        (_, x), _ = jax.lax.scan(body, (start, x0), jnp.arange(C))
+        (_, x), _ = jax.lax.scan(body, (start, tied_to(x0, start.t_diverged)), jnp.arange(C))
         return x
 
     # The transient window's pairs where it ended: the segment from `before`, its samples

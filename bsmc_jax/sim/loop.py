@@ -424,7 +424,31 @@ def closed_loop(
         min_abs_coeff=jnp.asarray(jnp.inf, dtype),
         max_abs_u_demand=jnp.zeros((), dtype),
     )
+    # The disturbance's phase depends on the scenario only: tied to the gains as well, it
+    # would be computed once per candidate in a vmap over gains.
+    init = tied_to(init._replace(waves=None), x0, controller)._replace(
+        waves=tied_to(init.waves, x0)
+    )
     return init, step, sample_at
+
+
+def tied_to(tree: Any, *refs: Any) -> Any:
+    """``tree`` with each leaf's values unchanged but computed from ``refs`` (a ``select``
+    between the leaf and itself on a flag read from each array leaf of ``refs``; XLA removes
+    it).
+
+    A scan's initial carry tied to what the run depends on (the scenario's state, the
+    controller's gains) is batched in every leaf under ``vmap`` over either, so that batching
+    the scan traces its body once: a carry that starts as a constant and becomes batched in
+    the first step makes JAX batch the body again for each such round (two or three times
+    for the closed loop; docs/performance.md, "Tracing").
+    """
+    # Arrays only: a controller may be a plain function, or hold Python numbers.
+    leaves = [jnp.ravel(r)[0] for r in jax.tree.leaves(refs) if isinstance(r, jax.Array)]
+    flag = leaves[0] == 0
+    for v in leaves[1:]:
+        flag = flag | (v == 0)
+    return jax.tree.map(lambda a: jax.lax.select(jnp.broadcast_to(flag, jnp.shape(a)), a, a), tree)
 
 
 def is_singular(carry: Carry, limits: Limits) -> Array:
