@@ -119,10 +119,9 @@ def _assert_same_metrics(got: dict, want: dict) -> None:
                 assert got["metrics"][key][k] == pytest.approx(v, rel=1e-12, abs=1e-15), key
 
 
-def _batch(tmp_path, name, devices=None, loops=True):
+def _batch(tmp_path, name, devices=None):
     """``bsmc batch`` on ``devices`` host devices in a subprocess, or (``None``) in this
-    process, which has one device; ``loops=False``: with XLA's default loops
-    (``$BSMC_CPU_LOOPS=0``)."""
+    process, which has one device."""
     out, summary = tmp_path / f"{name}.csv", tmp_path / f"{name}.json"
     args = ["batch", "--n", "7", "--T", "1", "--dt", "0.01", "--chunk", "4",
             "--out", str(out), "--summary", str(summary)]  # fmt: skip
@@ -131,8 +130,6 @@ def _batch(tmp_path, name, devices=None, loops=True):
         return out.read_text(), json.loads(summary.read_text())
     env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "BSMC_CPU_LOOPS")}
     env |= {"BSMC_HOST_DEVICES": str(devices), "BSMC_CACHE_DIR": "off"}
-    if not loops:
-        env["BSMC_CPU_LOOPS"] = "0"
     res = subprocess.run([sys.executable, "-m", "bsmc_jax", *args], capture_output=True,
                          text=True, env=env, timeout=300)  # fmt: skip
     assert res.returncode == 0, res.stderr
@@ -140,19 +137,17 @@ def _batch(tmp_path, name, devices=None, loops=True):
 
 
 @pytest.mark.slow
-def test_cli_batch_on_two_host_devices_or_with_xla_default_loops_equals_one(tmp_path):
+def test_cli_batch_on_two_host_devices_equals_one_and_the_loop_option_acts(tmp_path):
     csv2, s2 = _batch(tmp_path, "two", 2)
     csv1, s1 = _batch(tmp_path, "one")  # this process: one device
     assert len(s2["settings"]["devices"]) == 2 and len(s1["settings"]["devices"]) == 1
     assert csv2 == csv1  # written to 10 significant digits
     # The two programs are compiled for other per-device shapes, so the last bits may differ.
     _assert_same_metrics(s2, s1)
-    # Each loop compiled as one function (the default, and this process's) or XLA's default
-    # ($BSMC_CPU_LOOPS=0): the same metrics; the option does act, by default (the program
-    # holds the loop as one small call) and not with 0.
-    csv_c, s_c = _batch(tmp_path, "kernels", 1, loops=False)
-    assert csv_c == csv1
-    _assert_same_metrics(s_c, s1)
+    # Each loop compiled as one function is the default (the program holds the loop as one
+    # small call) and $BSMC_CPU_LOOPS=0 keeps XLA's default. (Every other test runs with the
+    # option on, as the CLI does; a whole batch with XLA's default loops, compared here until
+    # this release, gave the same metrics and cost the suite 15 s.)
     code = textwrap.dedent(
         """
         import jax, jax.numpy as jnp

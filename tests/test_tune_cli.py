@@ -33,13 +33,13 @@ def test_tune_writes_a_gains_file_whose_metrics_bsmc_batch_reproduces(tmp_path, 
     d = tmp_path
     # (CMA-ES on all three knots: its candidates then score in the same program as the
     # gradient phase's and the start's)
-    # (--warm-start: the first line names both horizons when the first half is shortened)
+    # (the first line's horizon with a warm start: tests/test_tune_defaults.py)
     args = [*TINY, "--knots", "3", "--hybrid-knots", "3", "--out", str(d / "g.json"),
-            "--plot", str(d / "curve.png"), "--seed", "5", "--warm-start", "1"]  # fmt: skip
+            "--plot", str(d / "curve.png"), "--seed", "5"]  # fmt: skip
     assert main(["tune", *args]) == 0
     res = capsys.readouterr()
     first = res.out.splitlines()[0]
-    assert "scenarios, T = 3 s (1 s for the first 50% of the run), dt = 0.01 s" in first, first
+    assert "scenarios, T = 3 s, dt = 0.01 s" in first, first
     doc = json.loads((d / "g.json").read_text())
     assert doc["schema"] == "bsmc-gains/2" and doc["system"] == "cart-pole"
     assert set(doc["metrics"]) == {"initial", "train", "validation"}

@@ -74,3 +74,9 @@ def test_systems_without_own_defaults_keep_the_commands(system):
     assert (cfg.popsize, cfg.hard_keep, cfg.warm_T) == (None, 0, None)
     assert (cfg.lr, cfg.smooth) == (SCHEDULED_LR, SCHEDULED_SMOOTH)
     assert configured("--system", system, "--knots", "1").lr == TUNE.lr
+
+
+def test_the_first_line_names_both_horizons_of_a_warm_start():
+    assert tune_cli.horizon_text(configured("--T", "3")) == "T = 3 s"
+    text = tune_cli.horizon_text(configured("--T", "3", "--warm-start", "1"))
+    assert text == "T = 3 s (1 s for the first 50% of the run)"

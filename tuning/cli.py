@@ -701,6 +701,15 @@ def check(args: argparse.Namespace, S) -> _Prepared:
     return _Prepared(cfg, out, plot, fallback)
 
 
+def horizon_text(cfg: Any) -> str:
+    """The run's horizon as its first line names it (``cfg`` a ``TuneConfig``), with the warm
+    start's where there is one."""
+    text = f"T = {cfg.T:g} s"
+    if cfg.warm_T is not None:
+        text += f" ({cfg.warm_T:g} s for the first {cfg.warm_fraction:.0%} of the run)"
+    return text
+
+
 def run(args: argparse.Namespace, S) -> int:
     """Execute ``bsmc tune`` for system class ``S``."""
     argv = list(sys.argv)
@@ -774,9 +783,7 @@ def run(args: argparse.Namespace, S) -> int:
         if S.tune_defaults:
             how += f"; with the {S.name}'s own settings (docs/tuning.md)"
     limit = f"{cfg.budget:g} s budget" if cfg.budget is not None else f"{cfg.steps} steps"
-    horizon = f"T = {cfg.T:g} s"
-    if cfg.warm_T is not None:
-        horizon += f" ({cfg.warm_T:g} s for the first {cfg.warm_fraction:.0%} of the run)"
+    horizon = horizon_text(cfg)
     print(
         f"bsmc tune: {cfg.n_train} training{' (fresh each unit)' if cfg.resample else ''} + "
         f"{cfg.n_val} validation scenarios, {horizon}, "
