@@ -272,6 +272,7 @@ def test_the_loops_initial_carry_is_batched_like_what_it_depends_on():
     import dataclasses
 
     from bsmc_jax import Features, closed_loop
+    from bsmc_jax.sim.loop import Carry
 
     base = paper_scenario(0.3)
 
@@ -298,10 +299,6 @@ def test_the_loops_initial_carry_is_batched_like_what_it_depends_on():
             return True
         return False
 
-    init, _, _ = closed_loop(
-        BSMC(), base, CartPole(), Limits(), dt=1e-3, mode="sampled",
-        features=Features(deltas=False, noise=False),
-    )  # fmt: skip
-    for name in init._fields:
+    for name in Carry._fields:
         assert batched(lambda a, n=name: field_of(n, a, eta), x0s), name
         assert batched(lambda a, n=name: field_of(n, x0, a), etas) == (name != "waves"), name
