@@ -61,6 +61,43 @@ def test_hat_weights_are_numpys_linear_interpolation():
     np.testing.assert_allclose(got, np.interp(v, knots, values), rtol=0, atol=1e-14)
 
 
+def test_the_schedules_gains_are_numpys_interpolation_with_derivatives_of_differences():
+    """``ScheduledGains.at`` reads two rows (a gather) and carries its own derivative rule:
+    values against ``np.interp``; derivatives in the table, the knots and the state against
+    central differences, in reverse and in forward mode."""
+    rng = np.random.default_rng(7)
+    knots = np.sort(rng.uniform(0.0, 1.0, 5))
+    eta, gamma = rng.uniform(1.0, 4.0, (5, 4)), rng.uniform(0.0, 0.05, (5, 4))
+
+    def gains(k, e, g, v):
+        at = ScheduledGains("theta", k, e, g).at(v)
+        return jnp.concatenate([jnp.stack(at.eta), jnp.stack(at.gamma)])
+
+    value = jax.jit(gains)
+    rev_of = [jax.jit(jax.jacrev(gains, argnums=n)) for n in range(4)]
+    fwd_of = [jax.jit(jax.jacfwd(gains, argnums=n)) for n in range(4)]
+    # inside and outside the knots, both signs; not on a knot (the interpolant's kinks)
+    vs = rng.choice([-1.0, 1.0], 16) * rng.uniform(-0.2, 1.2, 16)
+    vs = vs[np.min(np.abs(np.abs(vs)[:, None] - knots), axis=1) > 1e-3]
+    args = tuple(map(jnp.asarray, (knots, eta, gamma)))
+    for v in vs:
+        want = [np.interp(abs(v), knots, t[:, i]) for t in (eta, gamma) for i in range(4)]
+        np.testing.assert_allclose(np.asarray(value(*args, v)), want, rtol=0, atol=1e-14)
+        for n, arg in enumerate(args + (jnp.asarray(v),)):
+            rev, fwd = rev_of[n](*args, v), fwd_of[n](*args, v)
+            np.testing.assert_allclose(np.asarray(fwd), np.asarray(rev), rtol=0, atol=1e-13)
+            flat = np.asarray(arg, np.float64).ravel()
+            for j in range(flat.size):
+                e = np.zeros(flat.size)
+                e[j] = 1e-6
+                moved = [list(args) + [jnp.asarray(v)] for _ in range(2)]
+                moved[0][n] = jnp.asarray((flat + e).reshape(np.shape(arg)))
+                moved[1][n] = jnp.asarray((flat - e).reshape(np.shape(arg)))
+                fd = (np.asarray(value(*moved[0])) - np.asarray(value(*moved[1]))) / 2e-6
+                col = np.asarray(rev).reshape(8, -1)[:, j]
+                np.testing.assert_allclose(col, fd, rtol=1e-6, atol=1e-8, err_msg=f"{n} {j}")
+
+
 @pytest.mark.parametrize("name", SYSTEMS)
 def test_one_knot_is_the_constant_law_bit_for_bit(name):
     system = get_system(name)

@@ -168,16 +168,15 @@ def _local_parts(
     ``custom_vjp``)."""
     if reverse is None:
         reverse = "checkpoint" if cfg.grad == "fwd" else "once"
-    ctrl = controller(theta, cfg)
-    plant = ctrl.system
     limits = cfg.limits
     n = num_steps(cfg.T, cfg.dt)
 
-    def one(s):
+    def one(s, theta):
+        ctrl = controller(theta, cfg)
         return scenario_cost(
             ctrl,
             s,
-            plant,
+            ctrl.system,
             limits,
             cfg.objective,
             n=n,
@@ -187,7 +186,13 @@ def _local_parts(
             reverse=reverse,
         )
 
-    return jax.vmap(one)(scenarios)
+    if jnp.size(theta) == 8:
+        return jax.vmap(one, in_axes=(0, None))(scenarios, theta)
+    # A schedule's table copied to each scenario: its cotangent is then summed over the
+    # batch once, after the reverse scan, instead of at every step (XLA compiles that sum
+    # over the batch as a loop of its own; docs/performance.md, lever 17).
+    tables = jnp.broadcast_to(theta, (scenarios.x0.shape[0],) + jnp.shape(theta))
+    return jax.vmap(one)(scenarios, tables)
 
 
 #: :func:`batch_parts` traced once per configuration, device layout and argument shapes: a

@@ -169,8 +169,8 @@ def bsmc_control(ctrl: BSMC, x: ArrayLike, t: ArrayLike) -> ControlOutput:
     if isinstance(gains, ScheduledGains):
         # A frozen schedule: the gains at this state, constants for the derivatives below.
         gains = gains.at(x[schedule_index(system, gains)])
-    eta = jnp.asarray(gains.eta, dtype=dtype)
-    gamma = jnp.asarray(gains.gamma, dtype=dtype)
+    eta = tuple(jnp.asarray(e, dtype=dtype) for e in gains.eta)
+    gamma = tuple(jnp.asarray(e, dtype=dtype) for e in gains.gamma)
     eps = jnp.asarray(ctrl.epsilon, dtype=dtype)
     yd = ctrl.reference or _zero_reference
     t = jnp.asarray(t, dtype=dtype)

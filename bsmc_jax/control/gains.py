@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import NamedTuple
 
 import jax
@@ -101,21 +102,77 @@ class ScheduledGains:
         )
 
     def at(self, value: Array) -> Gains:
-        """The constant gains at ``|x_variable| = |value|`` (a scalar)."""
+        """The constant gains at ``|x_variable| = |value|`` (a scalar), each ``η_i`` and ``γ_i``
+        a scalar of its own (the law reads them one by one)."""
         eta, gamma = jnp.asarray(self.eta), jnp.asarray(self.gamma)
         if eta.shape[0] == 1:
             return Gains(eta=eta[0], gamma=gamma[0])
-        w = hat_weights(jnp.abs(value), jnp.asarray(self.knots, eta.dtype))
-        # Offsets from the first knot's gains: a schedule whose rows are all equal gives
-        # exactly those gains (Σ w = 1 holds only to rounding).
-        # A product and a sum, not a matrix product: a dot inside a loop keeps XLA's CPU
-        # backend from compiling the loop as one function (the CLI's default; the tuning
-        # step at 16 knots ran 1.6x slower with the dot; bsmc_jax.cli.common).
-        w = w[:, None]
-        return Gains(
-            eta=eta[0] + jnp.sum(w * (eta - eta[0]), axis=0),
-            gamma=gamma[0] + jnp.sum(w * (gamma - gamma[0]), axis=0),
-        )
+        knots = jnp.asarray(self.knots, eta.dtype)
+        eta_v, gamma_v = _interpolate(knots, eta, gamma, jnp.abs(value))
+        return Gains(eta=eta_v, gamma=gamma_v)
+
+
+def _segment(v: Array, knots: Array) -> tuple[Array, Array, Array]:
+    """The knot interval ``j`` that holds ``v`` (the first or last one outside the knots), the
+    position ``u`` in it (0 at knot ``j``, 1 at knot ``j + 1``, unclipped) and ``λ = clip(u)``."""
+    j = jnp.clip(jnp.sum(v >= knots[1:-1]), 0, knots.shape[0] - 2)
+    k0, k1 = knots[j], knots[j + 1]
+    u = (v - k0) / (k1 - k0)
+    return j, u, jnp.clip(u, 0.0, 1.0)
+
+
+def _rows(table: Array, j: Array, lam: Array) -> tuple[Array, ...]:
+    """The columns of ``table`` interpolated between rows ``j`` and ``j + 1``: row ``j`` plus
+    ``λ`` times the difference, so equal rows give exactly that row."""
+    a, b = table[j], table[j + 1]
+    return tuple(a[i] + lam * (b[i] - a[i]) for i in range(table.shape[1]))
+
+
+@jax.custom_jvp
+def _interpolate(knots: Array, eta: Array, gamma: Array, v: Array):
+    """``η`` and ``γ`` (rows at ``knots``) at ``v``, piecewise-linear, held outside the knots:
+    two rows read (a gather), not a weighted sum over all ``K`` — the forward step at 16 knots
+    costs about what constant gains cost (docs/performance.md, lever 17)."""
+    j, _, lam = _segment(v, knots)
+    return _rows(eta, j, lam), _rows(gamma, j, lam)
+
+
+@functools.partial(_interpolate.defjvp, symbolic_zeros=True)
+def _interpolate_jvp(primals, tangents):
+    # Reverse mode transposes this rule. Its tangent in the table is a weighted sum over all
+    # K rows (weights 1 − λ and λ on rows j and j + 1), whose transpose is a product that XLA
+    # vectorises over the batch; the tangent of the two gathered rows would transpose to a
+    # scatter into the table at every step (11.5 forwards instead of 4.0 at B = 32). The
+    # slope in the state is that of the segment on the right of v, zero where the ends are
+    # held.
+    knots, eta, gamma, v = primals
+    d_knots, d_eta, d_gamma, d_v = tangents
+    j, u, lam = _segment(v, knots)
+    out = (_rows(eta, j, lam), _rows(gamma, j, lam))
+    tangent = [jnp.zeros(t.shape[1:], t.dtype) for t in (eta, gamma)]
+    if not (_is_zero(d_eta) and _is_zero(d_gamma)):
+        row = jnp.arange(knots.shape[0])
+        w = (jnp.where(row == j, 1.0 - lam, 0.0) + jnp.where(row == j + 1, lam, 0.0))[:, None]
+        for n, d_table in enumerate((d_eta, d_gamma)):
+            if not _is_zero(d_table):
+                tangent[n] = tangent[n] + jnp.sum(w * d_table, axis=0)
+    if not _is_zero(d_knots):
+        # The interpolant's derivative in the knots: that of the weighted sum of offsets
+        # from the first row (one-sided as the clipped weights are, where v is on a knot).
+        def dense(k):
+            wk = hat_weights(v, k)[:, None]
+            return tuple(jnp.sum(wk * (t - t[0]), axis=0) for t in (eta, gamma))
+
+        tangent = [t + d for t, d in zip(tangent, jax.jvp(dense, (knots,), (d_knots,))[1])]
+    if not _is_zero(d_v):
+        slope = jnp.where((u >= 0.0) & (u < 1.0), d_v / (knots[j + 1] - knots[j]), 0.0)
+        tangent = [t + slope * (tab[j + 1] - tab[j]) for t, tab in zip(tangent, (eta, gamma))]
+    # Each gain's tangent a scalar of its own, as the interpolated gains are.
+    return out, tuple(tuple(t[i] for i in range(t.shape[0])) for t in tangent)
+
+
+def _is_zero(t) -> bool:
+    return isinstance(t, jax.custom_derivatives.SymbolicZero)
 
 
 def hat_weights(v: Array, knots: Array) -> Array:
