@@ -163,10 +163,12 @@ def _interpolate_jvp(primals, tangents):
             wk = hat_weights(v, k)[:, None]
             return tuple(jnp.sum(wk * (t - t[0]), axis=0) for t in (eta, gamma))
 
-        tangent = [t + d for t, d in zip(tangent, jax.jvp(dense, (knots,), (d_knots,))[1])]
+        knot_part = jax.jvp(dense, (knots,), (d_knots,))[1]
+        tangent = [t + d for t, d in zip(tangent, knot_part, strict=True)]
     if not _is_zero(d_v):
         slope = jnp.where((u >= 0.0) & (u < 1.0), d_v / (knots[j + 1] - knots[j]), 0.0)
-        tangent = [t + slope * (tab[j + 1] - tab[j]) for t, tab in zip(tangent, (eta, gamma))]
+        rise = (eta[j + 1] - eta[j], gamma[j + 1] - gamma[j])
+        tangent = [t + slope * r for t, r in zip(tangent, rise, strict=True)]
     # Each gain's tangent a scalar of its own, as the interpolated gains are.
     return out, tuple(tuple(t[i] for i in range(t.shape[0])) for t in tangent)
 
