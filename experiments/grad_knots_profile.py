@@ -5,15 +5,19 @@ gradient (reverse mode, as ``bsmc tune`` takes it) for constant gains and for a 
 ``--knots`` knots, and two *bounds* of the schedule's gradient — programs that are not
 gradients but leave out one part of its work:
 
-* ``knots' cotangent on the first row``: only the schedule's first knot gets a derivative
-  (``stop_gradient`` on the other rows where the law reads them; with none, XLA would drop
-  the whole reverse pass): about what the sum of ``w ⊗ ∂J/∂g`` over the knots, the gains
-  and the batch costs at each step;
+* ``knots' cotangent on the first row``: the table's values, but every row's derivative is
+  the first row's (``stop_gradient(θ) + (θ₁ − stop_gradient(θ₁))``; with no derivative at all
+  XLA would drop the whole reverse pass): about what accumulating ``w ⊗ ∂J/∂g`` over the
+  knots and the gains costs at each step;
 * ``no slope in the state``: the gains get no derivative through the scheduled state
   (``stop_gradient`` on ``|x_variable|`` where the schedule reads it): what differentiating
   the interpolation in the state costs;
 * ``neither``: both cut; what is left is the law's arithmetic with gains that differ from
   scenario to scenario and step to step.
+
+Since the schedule's interpolation got its own derivative rule (docs/performance.md, lever
+17) the bound programs, each compiled its own way, run as fast as the gradient or slower:
+they show that no single part of the schedule's derivative dominates, not what it costs.
 
 Then runs them in turn, ``--repeats`` rounds, and prints the medians in nanoseconds per
 scenario-step and as multiples of the same gains' forward evaluation. One device (pin the
@@ -68,7 +72,10 @@ def main() -> None:
             if "table" in cut:  # the first row keeps its derivative, so the reverse scan runs
 
                 def first_row_only(a):
-                    return jax.numpy.concatenate([a[:1], sg(a[1:])])
+                    # the table's values, with the first row's derivative on every row: no
+                    # (K, 8) cotangent per scenario-step, one row's
+                    a = jax.numpy.asarray(a)
+                    return sg(a) + (a[0] - sg(a[0]))[None, :]
 
                 self = gains_module.ScheduledGains(
                     self.variable, self.knots, first_row_only(self.eta), first_row_only(self.gamma)
