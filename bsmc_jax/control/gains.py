@@ -179,8 +179,9 @@ def _is_zero(t) -> bool:
 
 def hat_weights(v: Array, knots: Array) -> Array:
     """Weights ``(K,)`` of the piecewise-linear interpolant through ``knots`` at ``v``: two
-    neighbouring weights ``1 − λ`` and ``λ``, the end weight 1 outside the knots; no gather,
-    so it vectorises over a batch."""
+    neighbouring weights ``1 − λ`` and ``λ``, the end weight 1 outside the knots, as
+    differentiable functions of the knots (the schedule's derivative in its knots uses them;
+    its values and other derivatives come from two rows, :func:`_interpolate`)."""
     up = (v - knots[:-1]) / (knots[1:] - knots[:-1])  # (K-1,): 0 at knot j, 1 at knot j+1
     one = jnp.ones((1,), up.dtype)
     rising = jnp.concatenate([one, up])
