@@ -105,6 +105,46 @@ def test_once_step_gradient_equals_checkpoint():
     np.testing.assert_allclose(got_g, want_g, rtol=1e-12)
 
 
+def test_once_step_under_vmap_keeps_each_scenarios_cotangents():
+    """Under ``vmap`` the reverse step transposes the batched step: each scenario's gradient
+    stays its own (``vmap`` of ``grad``), the batch's sum is the gradient of the sum, and a
+    batch of parameters (the tuner's starts) around a batch of scenarios gets its own —
+    each as ``jax.checkpoint`` gives it. Per scenario: a batched float (``w``) and integer
+    (``k``) closed over, an integer in the carry; the parameters ``p`` shared."""
+
+    def loss(p, x0, w, k, step_fn):
+        def body(state, i):
+            x, count = state
+            drive = jnp.where(k > 1, jnp.cos(i * 0.01 * w), w)
+            x = x + 0.01 * (jnp.tanh(p[0] * _chain(x)) - p[1] * x * drive) / (1 + x * x)
+            return (x, count + k), x * w
+
+        (x, count), ys = jax.lax.scan(step_fn(body), (x0, 0), jnp.arange(150))
+        return x**2 + 0.1 * jnp.sum(ys) + count * 0.0
+
+    p = jnp.array([0.7, 1.3])
+    x0 = jnp.linspace(-1.0, 1.0, 6)
+    w = jnp.linspace(0.5, 2.0, 6)
+    k = jnp.arange(6)
+
+    def each(step_fn):  # one gradient per scenario
+        g = jax.grad(loss)
+        return jax.jit(jax.vmap(lambda a, b, c: g(p, a, b, c, step_fn)))(x0, w, k)
+
+    def summed(p, step_fn):
+        return jnp.sum(jax.vmap(lambda a, b, c: loss(p, a, b, c, step_fn))(x0, w, k))
+
+    def starts(step_fn):  # a batch of parameters around the batch of scenarios
+        ps = jnp.stack([p, 1.1 * p, 0.9 * p])
+        return jax.jit(jax.vmap(jax.value_and_grad(lambda q: summed(q, step_fn))))(ps)
+
+    np.testing.assert_allclose(each(once_step), each(jax.checkpoint), rtol=1e-12)
+    for got, want in zip(starts(once_step), starts(jax.checkpoint), strict=True):
+        np.testing.assert_allclose(got, want, rtol=1e-12)
+    total = jax.jit(jax.grad(summed), static_argnums=1)(p, once_step)
+    np.testing.assert_allclose(total, jnp.sum(each(jax.checkpoint), axis=0), rtol=1e-12)
+
+
 def _objective(system: str, reverse: str):
     cfg = TuneConfig.for_system(system, n_train=4, n_val=1, T=1.0, dt=2e-3)
     scenarios = Tuner(cfg).train

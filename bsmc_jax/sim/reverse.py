@@ -8,11 +8,14 @@ its result; it never copies a reduction or a division. Measured on the tuner's o
 against 1 110 → 1 261 in the forward step. :func:`once_step` wraps a scan body so that its
 reverse step is evaluated from its jaxpr with each such shared value passed through
 :func:`bsmc_jax.fastmath.kept_once`, a reduction that makes it one kernel's output, read by
-the others, and changes no value. docs/performance.md, levers 14 and 18.
+the others, and changes no value. Under ``vmap`` the reverse step is the transpose of the
+batched step rather than the batch of per-scenario transposes (the same values; XLA lays out
+and runs some of its kernels along the batch). docs/performance.md, levers 14, 18 and 19.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable
 from typing import Any
@@ -108,9 +111,19 @@ def _flatten(jaxpr, consts, in_nodes: list, flat: list, counter: list) -> list:
     return [read(a) for a in jaxpr.outvars]
 
 
-def _computed_once(flat: list, inputs: list, outputs: list, min_chain: int) -> set:
-    """The nodes to compute once: float values of at most :data:`MAX_SIZE` elements that at
-    least two operations (or an output and an operation) read and that at least
+def _per_scenario(shape: tuple, batch: int | None) -> int:
+    """Elements of a value of ``shape`` per scenario: a batched value (one with an axis of
+    ``batch`` scenarios) counts its elements divided by ``batch``."""
+    n = math.prod(shape)
+    return n // batch if batch and batch in shape else n
+
+
+def _computed_once(
+    flat: list, inputs: list, outputs: list, min_chain: int, batch: int | None = None
+) -> set:
+    """The nodes to compute once: float values of at most :data:`MAX_SIZE` elements per
+    scenario (``batch``: the scenarios of a batched step, ``None`` for one scenario's) that
+    at least two operations (or an output and an operation) read and that at least
     ``min_chain`` cheap operations make since the last such value or input, counted along
     every path (an upper bound of what XLA would copy)."""
     reads: dict = {}  # how many operations read each node
@@ -139,7 +152,7 @@ def _computed_once(flat: list, inputs: list, outputs: list, min_chain: int) -> s
                 reads.get(o, 0) >= 2
                 and c >= min_chain
                 and getattr(aval, "dtype", None) in _FLOATS
-                and math.prod(aval.shape) <= MAX_SIZE
+                and _per_scenario(aval.shape, batch) <= MAX_SIZE
             ):
                 once.add(o)
                 chain[o] = 0
@@ -148,13 +161,15 @@ def _computed_once(flat: list, inputs: list, outputs: list, min_chain: int) -> s
     return once
 
 
-def shared_once(fun: Callable, min_chain: int = MIN_CHAIN) -> Callable:
+def shared_once(fun: Callable, min_chain: int = MIN_CHAIN, batch: int | None = None) -> Callable:
     """``fun`` with the same values, evaluated from its jaxpr (calls, checkpoints and custom
     derivatives' primal functions in line) so that each floating-point value that several
     operations read, and that a chain of at least ``min_chain`` cheap operations computes,
-    passes through :func:`~bsmc_jax.fastmath.kept_once` (unchanged, bit for bit). Meant for
-    code that is not differentiated again (a custom VJP's backward pass): its derivatives
-    would be those of the primal functions, not of their custom rules."""
+    passes through :func:`~bsmc_jax.fastmath.kept_once` (unchanged, bit for bit). ``batch``:
+    the number of scenarios when ``fun`` computes a batch of them (sizes then count per
+    scenario, :data:`MAX_SIZE`). Meant for code that is not differentiated again (a custom
+    VJP's backward pass): its derivatives would be those of the primal functions, not of
+    their custom rules."""
 
     def run(*args):
         closed, out_shape = jax.make_jaxpr(fun, return_shape=True)(*args)
@@ -162,7 +177,7 @@ def shared_once(fun: Callable, min_chain: int = MIN_CHAIN) -> Callable:
         counter = [len(inputs)]
         flat: list = []
         outputs = _flatten(closed.jaxpr, closed.consts, inputs, flat, counter)
-        once = _computed_once(flat, inputs, outputs, min_chain)
+        once = _computed_once(flat, inputs, outputs, min_chain, batch)
         values = dict(zip(inputs, jax.tree.leaves(args), strict=True))
 
         def read(n):
@@ -179,12 +194,23 @@ def shared_once(fun: Callable, min_chain: int = MIN_CHAIN) -> Callable:
     return run
 
 
+def _axes(flags):
+    """``vmap``'s ``in_axes`` for a tree of batched flags: 0 where batched, else ``None``."""
+    return jax.tree.map(lambda b: 0 if b else None, flags)
+
+
 def once_step(body: Callable, min_chain: int = MIN_CHAIN) -> Callable:
     """A ``lax.scan`` body ``body(state, i) -> (state, out)`` with the same values whose
     reverse-mode derivative keeps only the step's inputs, like ``jax.checkpoint(body)``, and
     in the reverse scan re-runs the step and applies its transpose with its shared values
     computed once (:func:`shared_once`). ``i`` is the step's integer index; ``body`` may close
-    over values being differentiated. Not forward-differentiable (a ``custom_vjp``)."""
+    over values being differentiated. Not forward-differentiable (a ``custom_vjp``).
+
+    Under ``vmap`` (the tuner's batch of scenarios) the reverse step transposes the batched
+    step: every input is given its batch axis, so each scenario's cotangents are its own, as
+    they are without the rule, and ``vmap``'s sum over the batch for an unbatched input
+    follows. The values are those of the per-scenario transpose; the compiled step differs in
+    layout (docs/performance.md, lever 19: the value and gradient 7–9 % faster)."""
 
     def step(state, i):
         closed, out_shape = jax.make_jaxpr(body, return_shape=True)(state, i)
@@ -212,14 +238,34 @@ def once_step(body: Callable, min_chain: int = MIN_CHAIN) -> Callable:
         def fwd(d, o, state, i):
             return conv(d, o, state, i), (d, o, state, i)
 
+        def back(step, d, o, state, i, ct):
+            _, vjp = jax.vjp(lambda d_, s: step(d_, o, s, i), d, state)
+            return vjp(ct)
+
+        @jax.custom_batching.custom_vmap
+        def transposed(d, o, state, i, ct):
+            return shared_once(functools.partial(back, conv), min_chain)(d, o, state, i, ct)
+
+        @transposed.def_vmap
+        def _transposed_batch(size, batched, d, o, state, i, ct):
+            d_b, o_b, _, i_b, _ = batched
+
+            def spread(x, b):
+                return x if b else jnp.broadcast_to(x, (size, *jnp.shape(x)))
+
+            # Every differentiated input and cotangent batched: per-scenario cotangents.
+            d, state, ct = (
+                jax.tree.map(spread, tree, flags)
+                for tree, flags in zip((d, state, ct), (d_b, batched[2], batched[4]), strict=True)
+            )
+            step = jax.vmap(conv, in_axes=(0, _axes(o_b), 0, _axes(i_b)))
+            out = shared_once(functools.partial(back, step), min_chain, batch=size)(
+                d, o, state, i, ct
+            )
+            return out, jax.tree.map(lambda _: True, out)
+
         def bwd(res, ct):
-            d, o, state, i = res
-
-            def back(d, o, state, i, ct):
-                _, vjp = jax.vjp(lambda d_, s: conv(d_, o, s, i), d, state)
-                return vjp(ct)
-
-            d_d, d_state = shared_once(back, min_chain)(d, o, state, i, ct)
+            d_d, d_state = transposed(*res, ct)
             return d_d, None, d_state, None
 
         run.defvjp(fwd, bwd)
