@@ -51,11 +51,13 @@ def run_config(B: int, T: float, dt: float, mode: str, dtype: str, repeats: int)
         configure_cpu_loops,
         configure_cpu_vector_width,
         configure_host_devices,
+        configure_host_memory,
     )
 
     configure_host_devices()  # before JAX starts its backend, as the CLI does
     configure_cpu_loops()
     configure_cpu_vector_width()
+    configure_host_memory()
     import jax
     import numpy as np
 

@@ -30,10 +30,15 @@ import time
 
 
 def one(kind: str, B: int, T: float, dt: float, repeats: int, knots: int) -> dict:
-    from bsmc_jax.cli.common import configure_cpu_loops, configure_host_devices
+    from bsmc_jax.cli.common import (
+        configure_cpu_loops,
+        configure_host_devices,
+        configure_host_memory,
+    )
 
     configure_cpu_loops()  # as the CLI does, before JAX starts its backend
     configure_host_devices()
+    configure_host_memory()
     import jax
 
     jax.config.update("jax_enable_x64", True)

@@ -35,6 +35,12 @@ from bsmc_jax.cli.common import configure_cpu_loops
 # Runs inside each tree's own process; uses only the tuner API every version has had.
 _ONE = r"""
 import json, os, statistics, sys, time
+try:  # the allocator as this tree's bsmc tune sets it, where it does
+    from bsmc_jax.cli.common import configure_host_memory
+except ImportError:
+    pass
+else:
+    configure_host_memory()
 import jax
 jax.config.update("jax_enable_x64", True)
 from tuning.tuner import TuneConfig, Tuner

@@ -324,10 +324,15 @@ def main() -> None:
     args = ap.parse_args()
     if args.revert and args.ema:
         ap.error("--revert and --ema cannot be combined")
-    from bsmc_jax.cli.common import configure_cpu_loops, configure_host_devices
+    from bsmc_jax.cli.common import (
+        configure_cpu_loops,
+        configure_host_devices,
+        configure_host_memory,
+    )
 
     configure_host_devices()  # as bsmc tune does
     configure_cpu_loops()
+    configure_host_memory()
     print(
         f"machine: {platform.node()} ({platform.machine()}, {os.cpu_count()} cores), JAX "
         f"{jax.__version__}, {len(jax.devices())} {jax.devices()[0].platform} devices; "

@@ -51,10 +51,11 @@ def main() -> None:
     if args.knots < 2 or args.B < 1 or args.T <= 0 or args.dt <= 0 or args.repeats < 1:
         ap.error("need --knots ≥ 2, --B ≥ 1, --T > 0, --dt > 0, --repeats ≥ 1")
 
-    from bsmc_jax.cli.common import configure_cpu_loops
+    from bsmc_jax.cli.common import configure_cpu_loops, configure_host_memory
 
     os.environ["BSMC_HOST_DEVICES"] = "1"
     configure_cpu_loops()  # as the CLI does, before JAX starts its backend
+    configure_host_memory()
     import jax
 
     jax.config.update("jax_enable_x64", True)

@@ -41,10 +41,15 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=5)
     args = ap.parse_args()
     os.environ.setdefault("BSMC_HOST_DEVICES", "1")
-    from bsmc_jax.cli.common import configure_cpu_loops, configure_cpu_vector_width
+    from bsmc_jax.cli.common import (
+        configure_cpu_loops,
+        configure_cpu_vector_width,
+        configure_host_memory,
+    )
 
     configure_cpu_vector_width()  # as the CLI does
     configure_cpu_loops()
+    configure_host_memory()
 
     import jax
 

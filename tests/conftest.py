@@ -6,7 +6,7 @@ import tempfile
 
 import jax
 
-from bsmc_jax.cli.common import configure_cpu_loops
+from bsmc_jax.cli.common import configure_cpu_loops, configure_host_memory
 
 jax.config.update("jax_enable_x64", True)
 
@@ -38,6 +38,9 @@ os.environ.setdefault("BSMC_HOST_DEVICES", "1")
 # XLA's default instead). Subprocesses inherit it through $XLA_FLAGS; the tests that compare
 # the two settings set their own (tests/test_host_devices.py).
 configure_cpu_loops()
+# Freed memory kept for the next call, as every CLI command sets the C allocator (in-process
+# CLI calls would otherwise set it part-way through a worker's run).
+configure_host_memory()
 
 
 # The longest modules first (seconds on the 2-core development machine, summed per module):

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import platform
 import subprocess
 import sys
 import textwrap
@@ -19,6 +20,7 @@ from bsmc_jax.cli.common import (
     configure_cpu_loops,
     configure_cpu_vector_width,
     configure_host_devices,
+    configure_host_memory,
 )
 
 FLAG = "--xla_force_host_platform_device_count"
@@ -87,6 +89,48 @@ def test_bad_device_count_is_one_line_status_2(monkeypatch, capsys):
     assert main(["simulate", "--T", "1", "--dt", "0.01"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err == ["bsmc: error: $BSMC_HOST_DEVICES must be a positive integer, got 'many'"]
+
+
+_FAULTS = """
+import resource, sys
+from bsmc_jax.cli.common import configure_host_memory
+kept = configure_host_memory()
+import numpy as np
+
+def touch():  # 128 MB allocated, written and freed, as a compiled program's buffers are
+    a = np.empty(2**24)
+    a[:] = 1.0
+    del a
+
+touch()
+before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+touch()
+print(kept, resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+"""
+
+
+def test_freed_memory_is_kept_for_the_next_call_unless_turned_off(monkeypatch, capsys):
+    monkeypatch.setenv("BSMC_KEEP_MEMORY", "0")
+    assert not configure_host_memory()
+    monkeypatch.setenv("BSMC_KEEP_MEMORY", "yes")
+    with pytest.raises(BadInput, match=r"\$BSMC_KEEP_MEMORY must be 0 or 1, got 'yes'"):
+        configure_host_memory()
+    assert main(["simulate", "--T", "0.1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["bsmc: error: $BSMC_KEEP_MEMORY must be 0 or 1, got 'yes'"]
+    if platform.libc_ver()[0] != "glibc":
+        pytest.skip("the allocator is configured only with glibc's")
+    # The kernel's count of page faults for the second block, in fresh processes: mapped
+    # again from the kernel (at least one fault per 2 MB page) unless the first one is kept.
+    faults = {}
+    for keep in ("0", "1"):
+        env = dict(os.environ, BSMC_KEEP_MEMORY=keep)
+        out = subprocess.run(
+            [sys.executable, "-c", _FAULTS], capture_output=True, text=True, env=env, check=True
+        ).stdout.split()
+        assert out[0] == str(keep == "1"), out
+        faults[keep] = int(out[1])
+    assert faults["1"] <= 8 and faults["0"] >= 64, faults
 
 
 LOOP_OPTION = "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold"

@@ -373,6 +373,47 @@ def configure_host_devices() -> int | None:
     return n
 
 
+#: Set to ``0`` to leave the C allocator's settings alone.
+KEEP_MEMORY_ENV = "BSMC_KEEP_MEMORY"
+# glibc's mallopt(3) parameters.
+_M_TRIM_THRESHOLD, _M_MMAP_MAX, _M_ARENA_MAX = -1, -4, -8
+
+
+def configure_host_memory() -> bool:
+    """Let the C allocator keep the memory a compiled program frees for its next call,
+    before JAX starts its threads (the CLI's default; ``$BSMC_KEEP_MEMORY=0`` turns it off).
+
+    Each call of a compiled gradient asks for its stored forward pass anew — at ``B = 256``,
+    ``T = 40 s``, ``dt = 1 ms`` about 0.8 GB per device — and glibc maps such a block from
+    the kernel and unmaps it when it is freed, so every call faults in and zeroes every page
+    again: 383 000 page faults and 1 s of system time per value and gradient, 10–20 % of its
+    time (docs/performance.md, lever 20). With one arena for all threads, no ``mmap`` for
+    large blocks and no trimming (``mallopt``), freed blocks stay in the process for the
+    next call; the process keeps its peak memory until it exits. Only with glibc (elsewhere
+    nothing is changed). Returns whether the allocator was configured.
+
+    Raises:
+        BadInput: ``$BSMC_KEEP_MEMORY`` is neither ``0`` nor ``1``.
+    """
+    text = os.environ.get(KEEP_MEMORY_ENV, "1")
+    if text not in ("0", "1"):
+        raise BadInput(f"${KEEP_MEMORY_ENV} must be 0 or 1, got {text!r}")
+    if text == "0":
+        return False
+    import ctypes
+    import platform
+
+    if platform.libc_ver()[0] != "glibc":
+        return False
+    try:
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError):
+        return False
+    mallopt.argtypes, mallopt.restype = (ctypes.c_int, ctypes.c_int), ctypes.c_int
+    settings = ((_M_ARENA_MAX, 1), (_M_MMAP_MAX, 0), (_M_TRIM_THRESHOLD, -1))
+    return all(mallopt(param, value) == 1 for param, value in settings)
+
+
 class ProgressLine:
     """Progress on stderr: a bar redrawn in place on a terminal; elsewhere (a log file, a
     pipe, a batch job) one full line every ``$BSMC_PROGRESS_EVERY`` seconds (default 10)

@@ -23,6 +23,7 @@ from .common import (
     configure_cpu_loops,
     configure_cpu_vector_width,
     configure_host_devices,
+    configure_host_memory,
     deferred_interrupts,
     interrupted,
 )
@@ -95,6 +96,7 @@ def main(argv: list[str] | None = None) -> int:
         catch_interrupts()
         configure_host_devices()
         configure_cpu_loops()
+        configure_host_memory()
         # Wider vectors speed up a batch but slow the tuner's small-batch gradient
         # (measured 1.5x slower at B = 32), so only the batch command asks for them.
         if next((a for a in argv if not a.startswith("-")), None) == "batch":
