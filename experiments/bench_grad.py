@@ -8,7 +8,9 @@ parameter) — and reports compile times, the median run times over ``--repeats`
 ratio and the peak resident memory. Each mode runs in a fresh process (so the peak memory is
 that mode's) that times the forward evaluation too, right before, so the ratio compares
 two timings from one process. XLA gets one CPU device per core, as ``bsmc tune`` asks for
-(``$BSMC_HOST_DEVICES`` overrides), and each loop compiled as one function. ``--knots K``
+(``$BSMC_HOST_DEVICES`` overrides), each loop compiled as one function, and the C allocator
+keeps freed memory for the next call as the CLI sets it (``$BSMC_KEEP_MEMORY=0`` leaves it
+alone; the page faults per timed call are reported: docs/performance.md, lever 20). ``--knots K``
 tunes a schedule of ``K`` knots (``bsmc tune``'s default is 16) instead of the eight constant
 gains; forward mode is then left out (``8 K`` tangents). A script, not a test.
 
@@ -54,23 +56,25 @@ def one(kind: str, B: int, T: float, dt: float, repeats: int, knots: int) -> dic
     value = jax.jit(lambda z, s: make_loss(cfg)(z, s)[0])
     grad = jax.jit(lambda z, s: value_and_grad(cfg)(z, s)[1])
 
-    def timed(f) -> tuple[float, float]:
+    def timed(f) -> tuple[float, float, float]:
         t0 = time.perf_counter()
         compiled = f.lower(z, train).compile()
         compile_s = time.perf_counter() - t0
         jax.block_until_ready(compiled(z, train))
         times = []
+        faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
         for _ in range(repeats):
             t0 = time.perf_counter()
             jax.block_until_ready(compiled(z, train))
             times.append(time.perf_counter() - t0)
-        return compile_s, statistics.median(times)
+        faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt - faults
+        return compile_s, statistics.median(times), faults / repeats
 
     # The forward evaluation is timed in the same process, right before, so the ratio does
     # not mix two processes on a shared machine; peak memory is the process's, i.e. that
     # of the gradient (the forward pass needs far less).
-    v_compile, v_run = timed(value)
-    g_compile, g_run = timed(grad)
+    v_compile, v_run, _ = timed(value)
+    g_compile, g_run, g_faults = timed(grad)
     return {
         "kind": kind,
         "value_compile_s": v_compile,
@@ -78,6 +82,9 @@ def one(kind: str, B: int, T: float, dt: float, repeats: int, knots: int) -> dic
         "compile_s": g_compile,
         "run_s": g_run,
         "ratio": g_run / v_run,
+        # the kernel's page faults per timed value and gradient: 0 once the C allocator
+        # keeps freed memory (as the CLI sets it), ~3.8e5 when it does not (B = 256, T = 40 s)
+        "page_faults_per_call": g_faults,
         "devices": jax.device_count(),
         "peak_rss_MiB": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
     }
@@ -129,8 +136,8 @@ def main() -> None:
         print(
             f"  {label[kind]:<30} objective: compile {r['value_compile_s']:5.1f} s, run "
             f"{r['value_run_s']:6.2f} s | value+grad: compile {r['compile_s']:5.1f} s, run "
-            f"{r['run_s']:7.2f} s | x{r['ratio']:5.2f} | peak RSS {r['peak_rss_MiB']:6.0f} MiB | "
-            f"{r['devices']} device(s)",
+            f"{r['run_s']:7.2f} s | x{r['ratio']:5.2f} | peak RSS {r['peak_rss_MiB']:6.0f} MiB, "
+            f"{r['page_faults_per_call']:.0f} page faults per call | {r['devices']} device(s)",
             flush=True,
         )
     if args.json:
