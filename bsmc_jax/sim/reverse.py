@@ -210,7 +210,7 @@ def once_step(body: Callable, min_chain: int = MIN_CHAIN) -> Callable:
     step: every input is given its batch axis, so each scenario's cotangents are its own, as
     they are without the rule, and ``vmap``'s sum over the batch for an unbatched input
     follows. The values are those of the per-scenario transpose; the compiled step differs in
-    layout (docs/performance.md, lever 19: the value and gradient 7–9 % faster)."""
+    layout (docs/performance.md, lever 19: the value and gradient 7–10 % faster)."""
 
     def step(state, i):
         closed, out_shape = jax.make_jaxpr(body, return_shape=True)(state, i)
