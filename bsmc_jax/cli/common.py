@@ -308,6 +308,18 @@ def configure_cpu_vector_width(cpuinfo: str = "/proc/cpuinfo") -> int | None:
     return 512
 
 
+def _switched_on(name: str) -> bool:
+    """The environment variable ``name`` as a switch: unset or ``1`` on, ``0`` off.
+
+    Raises:
+        BadInput: it is set to anything else.
+    """
+    text = os.environ.get(name, "1")
+    if text not in ("0", "1"):
+        raise BadInput(f"${name} must be 0 or 1, got {text!r}")
+    return text == "1"
+
+
 #: Set to ``0`` to keep XLA's default (each loop step a series of kernel calls).
 CPU_LOOPS_ENV = "BSMC_CPU_LOOPS"
 
@@ -329,10 +341,7 @@ def configure_cpu_loops() -> bool:
     Raises:
         BadInput: ``$BSMC_CPU_LOOPS`` is neither ``0`` nor ``1``.
     """
-    text = os.environ.get(CPU_LOOPS_ENV, "1")
-    if text not in ("0", "1"):
-        raise BadInput(f"${CPU_LOOPS_ENV} must be 0 or 1, got {text!r}")
-    if text == "0":
+    if not _switched_on(CPU_LOOPS_ENV):
         return False
     flags = os.environ.get("XLA_FLAGS", "")
     if _BACKEND_OPTIONS_FLAG in flags:
@@ -395,10 +404,7 @@ def configure_host_memory() -> bool:
     Raises:
         BadInput: ``$BSMC_KEEP_MEMORY`` is neither ``0`` nor ``1``.
     """
-    text = os.environ.get(KEEP_MEMORY_ENV, "1")
-    if text not in ("0", "1"):
-        raise BadInput(f"${KEEP_MEMORY_ENV} must be 0 or 1, got {text!r}")
-    if text == "0":
+    if not _switched_on(KEEP_MEMORY_ENV):
         return False
     import ctypes
     import platform

@@ -248,7 +248,7 @@ def once_step(body: Callable, min_chain: int = MIN_CHAIN) -> Callable:
 
         @transposed.def_vmap
         def _transposed_batch(size, batched, d, o, state, i, ct):
-            d_b, o_b, _, i_b, _ = batched
+            d_b, o_b, s_b, i_b, ct_b = batched
 
             def spread(x, b):
                 return x if b else jnp.broadcast_to(x, (size, *jnp.shape(x)))
@@ -256,7 +256,7 @@ def once_step(body: Callable, min_chain: int = MIN_CHAIN) -> Callable:
             # Every differentiated input and cotangent batched: per-scenario cotangents.
             d, state, ct = (
                 jax.tree.map(spread, tree, flags)
-                for tree, flags in zip((d, state, ct), (d_b, batched[2], batched[4]), strict=True)
+                for tree, flags in zip((d, state, ct), (d_b, s_b, ct_b), strict=True)
             )
             step = jax.vmap(conv, in_axes=(0, _axes(o_b), 0, _axes(i_b)))
             out = shared_once(functools.partial(back, step), min_chain, batch=size)(
