@@ -406,11 +406,13 @@ def configure_host_memory() -> bool:
     """
     if not _switched_on(KEEP_MEMORY_ENV):
         return False
-    import ctypes
-    import platform
-
-    if platform.libc_ver()[0] != "glibc":
+    try:  # glibc's version string, without importing `platform` on every command's start
+        if not (os.confstr("CS_GNU_LIBC_VERSION") or "").startswith("glibc"):
+            return False
+    except (AttributeError, ValueError, OSError):
         return False
+    import ctypes
+
     try:
         mallopt = ctypes.CDLL(None).mallopt
     except (OSError, AttributeError):
